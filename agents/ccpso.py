@@ -1,0 +1,166 @@
+"""CCPSO (Algorithm 1, (9), (17)): one swarm per robot, batched over robots.
+
+The optimiser is transport-agnostic: `run_generation` takes a robot's step problem, its swarm
+and its neighbours' global bests of the previous generation, and returns the swarm of the next
+generation, whose global best is what the robot publishes. The in-process loop calls it with all
+robots in one batch; an agent process with its own robot only.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from agents.kernels import pso_move
+from agents.problem import (
+    Neighbourhood,
+    StepProblem,
+    neighbourhood,
+    plan_costs,
+    terminal_lateral_error,
+)
+from agents.repair import repair_plans
+from world.scenario import CcpsoConfig
+
+
+@dataclass
+class Swarm:
+    """The swarms of B robots, updated in place generation by generation.
+
+    position, velocity, best_position: (B, P, N, 2) [v, omega];
+    best_cost, best_ok: (B, P); global_best: (B, N, 2); global_cost, global_ok: (B,).
+    ok means the plan passed the repair (always False with repair off).
+    """
+
+    position: np.ndarray
+    velocity: np.ndarray
+    best_position: np.ndarray
+    best_cost: np.ndarray
+    best_ok: np.ndarray
+    global_best: np.ndarray
+    global_cost: np.ndarray
+    global_ok: np.ndarray
+    generation: int
+
+
+@dataclass(frozen=True)
+class StepResult:
+    """A robot batch's answer for one control step.
+
+    plan: (B, N, 2) the final global best; cost: (B,) its cost against the neighbours' final
+    bests; generations: (B,) generations run; repaired: (B,) the plan passed the repair;
+    terminal_residual: (B,) |e_jy(t_k + T)| of the plan against the neighbours' final bests;
+    cost_history: (B, L) global-best cost after each generation.
+    """
+
+    plan: np.ndarray
+    cost: np.ndarray
+    generations: np.ndarray
+    repaired: np.ndarray
+    terminal_residual: np.ndarray
+    cost_history: np.ndarray
+
+
+def box(problem: StepProblem) -> tuple[np.ndarray, np.ndarray]:
+    """Lower and upper bounds of a particle's entries, each (2,) [v, omega]."""
+    lower = np.array([0.0, -problem.omega_max_radps])
+    upper = np.array([problem.v_max_mps, problem.omega_max_radps])
+    return lower, upper
+
+
+def shifted_plan(plan: np.ndarray) -> np.ndarray:
+    """The previous step's plan moved one step on, its last input repeated: (..., N, 2)."""
+    return np.concatenate([plan[..., 1:, :], plan[..., -1:, :]], axis=-2)
+
+
+def init_swarm(problem: StepProblem, uniform: np.ndarray, warm_plan: np.ndarray | None) -> Swarm:
+    """Particles uniform in the box (uniform: (B, P, N, 2) in [0, 1)), velocities zero.
+
+    warm_plan: (B, N, 2) or None; when given it replaces particle 0 (the MPC warm start).
+    """
+    lower, upper = box(problem)
+    position = lower + uniform * (upper - lower)
+    if warm_plan is not None:
+        position[:, 0] = np.clip(warm_plan, lower, upper)
+    batch, particles = position.shape[:2]
+    return Swarm(
+        position=position,
+        velocity=np.zeros_like(position),
+        best_position=position.copy(),
+        best_cost=np.full((batch, particles), np.inf),
+        best_ok=np.zeros((batch, particles), dtype=bool),
+        global_best=position[:, 0].copy(),
+        global_cost=np.full(batch, np.inf),
+        global_ok=np.zeros(batch, dtype=bool),
+        generation=0,
+    )
+
+
+def run_generation(
+    problem: StepProblem,
+    swarm: Swarm,
+    nbr_plans: np.ndarray,
+    config: CcpsoConfig,
+    random_pair: np.ndarray,
+) -> None:
+    """One generation l of Algorithm 1 for a batch of robots; updates swarm in place.
+
+    nbr_plans: (B, K, N, 2) the neighbours' global bests of generation l - 1 (padding slots are
+    ignored); random_pair: (B, 2, P, N, 2) uniform [0, 1), R1 and R2 of (9b).
+    Repairs every particle (when on; it keeps its repaired position), evaluates it, updates
+    personal and global bests, then moves the particles by (9) with the inertia weight (17).
+    """
+    nbh = neighbourhood(problem, nbr_plans)
+    if config.repair:
+        repaired = repair_plans(
+            problem.state, swarm.position, nbh.desired[:, -1], problem.dt_s, problem.omega_max_radps
+        )
+        swarm.position = repaired.plans
+        ok = repaired.ok
+    else:
+        ok = np.zeros(swarm.position.shape[:2], dtype=bool)
+    cost = plan_costs(problem, nbh, swarm.position)
+    if config.reevaluate_bests and swarm.generation > 0:
+        swarm.best_cost = plan_costs(problem, nbh, swarm.best_position)
+        swarm.global_cost = plan_costs(problem, nbh, swarm.global_best[:, None])[:, 0]
+    inertia = config.w_max - (config.w_max - config.w_min) * swarm.generation / config.generations
+    lower, upper = box(problem)
+    pso_move(
+        swarm.position,
+        swarm.velocity,
+        cost,
+        ok,
+        swarm.best_position,
+        swarm.best_cost,
+        swarm.best_ok,
+        swarm.global_best,
+        swarm.global_cost,
+        swarm.global_ok,
+        random_pair,
+        inertia,
+        config.c1,
+        config.c2,
+        lower,
+        upper,
+        config.velocity_clamp * (upper - lower),
+    )
+    swarm.generation += 1
+
+
+def finish_step(
+    problem: StepProblem, swarm: Swarm, nbr_plans: np.ndarray, cost_history: np.ndarray
+) -> StepResult:
+    """The step's answer: the global best, judged against the neighbours' final bests."""
+    nbh: Neighbourhood = neighbourhood(problem, nbr_plans)
+    plan = swarm.global_best
+    residual = np.abs(terminal_lateral_error(problem, nbh, plan[:, None]))[:, 0]
+    cost = plan_costs(problem, nbh, plan[:, None])[:, 0]
+    return StepResult(
+        plan=plan,
+        cost=cost,
+        generations=np.full(len(plan), swarm.generation),
+        repaired=swarm.global_ok.copy(),
+        terminal_residual=residual,
+        cost_history=cost_history,
+    )

@@ -1,0 +1,235 @@
+"""Compiled hot path of CCPSO: repair and cost of every particle, one plan at a time.
+
+The same math as `agents.repair.repair_plans_numpy` and `agents.problem.plan_costs_numpy` (the
+vectorised numpy reference the tests hold these kernels to), written as scalar loops that numba
+compiles: a generation of 50 particles costs tens of microseconds here instead of milliseconds,
+which is what makes 5 Hz with 100 generations possible for many robots on two cores.
+Each plan's numbers come from the same scalar instructions whatever the batch, so one robot
+gives the same bits in the in-process batch and in its own agent process.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+_TWO_PI = 2.0 * math.pi
+
+
+@njit(cache=True, inline="always")
+def _wrap(angle: float) -> float:
+    return angle - _TWO_PI * math.ceil((angle - math.pi) / _TWO_PI)
+
+
+@njit(cache=True)
+def _rollout(state, plan, dt, x, y, theta, cos_theta, sin_theta):
+    """Euler rollout of one plan (N, 2) into x, y, theta, cos theta, sin theta (N + 1,)."""
+    steps = plan.shape[0]
+    x[0] = state[0]
+    y[0] = state[1]
+    theta[0] = state[2]
+    for m in range(steps):
+        cos_theta[m] = math.cos(theta[m])
+        sin_theta[m] = math.sin(theta[m])
+        theta[m + 1] = theta[m] + plan[m, 1] * dt
+        x[m + 1] = x[m] + plan[m, 0] * dt * cos_theta[m]
+        y[m + 1] = y[m] + plan[m, 0] * dt * sin_theta[m]
+    cos_theta[steps] = math.cos(theta[steps])
+    sin_theta[steps] = math.sin(theta[steps])
+
+
+@njit(cache=True)
+def _scratch(steps):
+    return np.empty((5, steps + 1))
+
+
+@njit(cache=True)
+def _repair_one(state, plan, target, dt, omega_max, at_target_m, work):
+    """Repair plan (N, 2) in place; returns (ok, stages). See repair_plans_numpy for the geometry.
+
+    Angles are handled as unit vectors: the turn to a root is one atan2 of (cross, dot) with the
+    current heading, and the tail turns by products with cos/sin the rollout already has.
+    """
+    steps = plan.shape[0]
+    x, y, cos_theta, sin_theta = work[0], work[1], work[3], work[4]
+    _rollout(state, plan, dt, x, y, work[2], cos_theta, sin_theta)
+    end_x = x[steps]
+    end_y = y[steps]
+    if math.hypot(target[0] - end_x, target[1] - end_y) <= at_target_m:
+        return True, 0
+    cos_sat = math.cos(omega_max * dt)
+    sin_sat = math.sin(omega_max * dt)
+    cos_tail = 1.0  # cos and sin of S = sum_{n >= m} omega_n dt
+    sin_tail = 0.0
+    for m in range(steps, 0, -1):
+        # current terminal heading theta_m + S, as a unit vector
+        h_x = cos_theta[m] * cos_tail - sin_theta[m] * sin_tail
+        h_y = sin_theta[m] * cos_tail + cos_theta[m] * sin_tail
+        c_x = target[0] - x[m]
+        c_y = target[1] - y[m]
+        dist = math.hypot(c_x, c_y)
+        d_x = end_x - x[m]
+        d_y = end_y - y[m]
+        tail_re = d_x * h_x + d_y * h_y  # D1 cos(beta - S)
+        tail_im = d_y * h_x - d_x * h_y  # D1 sin(beta - S)
+        omega_old = plan[m - 1, 1]
+        ratio = tail_im / dist if dist > 0.0 else math.inf
+        has_root = False
+        turn = 0.0
+        if abs(ratio) <= 1.0:
+            root = math.sqrt(1.0 - ratio * ratio)
+            along = dist * root
+            faces_first = along > tail_re  # psi = angle(c) - asin(ratio)
+            faces_second = -along > tail_re  # psi = angle(c) - pi + asin(ratio)
+            u_x = c_x / dist
+            u_y = c_y / dist
+            # first root direction: u * (root - i ratio); second: -u * (root + i ratio)
+            a_x = u_x * root + u_y * ratio
+            a_y = u_y * root - u_x * ratio
+            b_x = -(u_x * root - u_y * ratio)
+            b_y = -(u_y * root + u_x * ratio)
+            turn_first = math.atan2(h_x * a_y - h_y * a_x, h_x * a_x + h_y * a_y)
+            turn_second = math.atan2(h_x * b_y - h_y * b_x, h_x * b_x + h_y * b_y)
+            if faces_first and (not faces_second or abs(turn_first) <= abs(turn_second)):
+                turn = turn_first
+                has_root = True
+            elif faces_second:
+                turn = turn_second
+                has_root = True
+        if has_root:
+            needed = omega_old + turn / dt
+            if abs(needed) <= omega_max:
+                plan[m - 1, 1] = needed
+                return True, steps - m + 1
+            wish = needed
+        else:
+            t_x = target[0] - end_x
+            t_y = target[1] - end_y
+            wish = omega_old + math.atan2(h_x * t_y - h_y * t_x, h_x * t_x + h_y * t_y) / dt
+        sign = 1.0 if wish >= 0.0 else -1.0
+        saturated = sign * omega_max
+        # The tail turns about X_m by (saturated - omega_old) dt: e^{i sat dt} e^{-i omega_old dt},
+        # with e^{i omega_old dt} = e^{i theta_m} e^{-i theta_{m-1}} from the rollout.
+        old_c = cos_theta[m] * cos_theta[m - 1] + sin_theta[m] * sin_theta[m - 1]
+        old_s = sin_theta[m] * cos_theta[m - 1] - cos_theta[m] * sin_theta[m - 1]
+        rot_c = cos_sat * old_c + sign * sin_sat * old_s
+        rot_s = sign * sin_sat * old_c - cos_sat * old_s
+        end_x = x[m] + d_x * rot_c - d_y * rot_s
+        end_y = y[m] + d_x * rot_s + d_y * rot_c
+        plan[m - 1, 1] = saturated
+        cos_tail, sin_tail = (
+            cos_tail * cos_sat - sign * sin_tail * sin_sat,
+            sin_tail * cos_sat + sign * cos_tail * sin_sat,
+        )
+    return False, steps
+
+
+@njit(cache=True)
+def repair_batch(states, plans, targets, dt, omega_max, at_target_m, ok, stages):
+    """Repair plans (B, P, N, 2) in place against targets (B, 2) from states (B, 3).
+
+    Writes ok (B, P) bool and stages (B, P) int.
+    """
+    batch, particles, steps = plans.shape[0], plans.shape[1], plans.shape[2]
+    work = _scratch(steps)
+    for b in range(batch):
+        for p in range(particles):
+            good, touched = _repair_one(
+                states[b], plans[b, p], targets[b], dt, omega_max, at_target_m, work
+            )
+            ok[b, p] = good
+            stages[b, p] = touched
+
+
+@njit(cache=True)
+def cost_batch(states, plans, desired, nbr_theta, nbr_weight, ref_theta, mu, gain, q, r, dt, out):
+    """J_j (5) of every plan, written to out (B, P); the sum over m runs left to right.
+
+    states (B, 3); plans (B, P, N, 2); desired (B, N + 1, 2) X_jd; nbr_theta (B, K, N + 1);
+    nbr_weight (B, K); ref_theta (B, N + 1); mu, gain (B,) with gain = N_j + mu_j;
+    q (3,), r (2,) diagonals of Q and R.
+    """
+    batch, particles, steps = plans.shape[0], plans.shape[1], plans.shape[2]
+    width = nbr_theta.shape[1]
+    work = _scratch(steps)
+    x, y, theta, cos_theta, sin_theta = work[0], work[1], work[2], work[3], work[4]
+    for b in range(batch):
+        for p in range(particles):
+            _rollout(states[b], plans[b, p], dt, x, y, theta, cos_theta, sin_theta)
+            total = 0.0
+            e_x = e_y = e_theta = 0.0
+            for m in range(1, steps + 1):
+                z_x = gain[b] * (desired[b, m, 0] - x[m])
+                z_y = gain[b] * (desired[b, m, 1] - y[m])
+                e_theta = mu[b] * _wrap(ref_theta[b, m] - theta[m])
+                for k in range(width):
+                    e_theta = e_theta + nbr_weight[b, k] * _wrap(nbr_theta[b, k, m] - theta[m])
+                c = cos_theta[m]
+                s = sin_theta[m]
+                e_x = c * z_x + s * z_y
+                e_y = -s * z_x + c * z_y
+                running = q[0] * (e_x * e_x) + q[1] * (e_y * e_y) + q[2] * (e_theta * e_theta)
+                v = plans[b, p, m - 1, 0]
+                w = plans[b, p, m - 1, 1]
+                running = running + r[0] * (v * v) + r[1] * (w * w)
+                total += running
+            out[b, p] = total * dt + 0.5 * (e_x * e_x + e_y * e_y + e_theta * e_theta)
+
+
+@njit(cache=True)
+def pso_move(
+    position,
+    velocity,
+    cost,
+    ok,
+    best_position,
+    best_cost,
+    best_ok,
+    global_best,
+    global_cost,
+    global_ok,
+    random_pair,
+    inertia,
+    c1,
+    c2,
+    lower,
+    upper,
+    reach,
+):
+    """Algorithm 1's best updates, then (9): personal bests, the global best, velocity, position.
+
+    position, velocity, best_position: (B, P, N, 2), updated in place (position holds the
+    evaluated particles on entry); cost, ok: (B, P) of position; best_cost, best_ok: (B, P);
+    global_best (B, N, 2), global_cost, global_ok (B,): in place; random_pair (B, 2, P, N, 2) R1,
+    R2; lower, upper, reach: (2,) box and velocity clamp per input. The first particle with the
+    lowest personal best wins ties, as np.argmin would.
+    """
+    batch, particles, steps = position.shape[0], position.shape[1], position.shape[2]
+    for b in range(batch):
+        for p in range(particles):
+            if cost[b, p] < best_cost[b, p]:
+                best_cost[b, p] = cost[b, p]
+                best_ok[b, p] = ok[b, p]
+                best_position[b, p] = position[b, p]
+        leader = 0
+        for p in range(1, particles):
+            if best_cost[b, p] < best_cost[b, leader]:
+                leader = p
+        if best_cost[b, leader] < global_cost[b]:
+            global_cost[b] = best_cost[b, leader]
+            global_ok[b] = best_ok[b, leader]
+            global_best[b] = best_position[b, leader]
+        for p in range(particles):
+            for m in range(steps):
+                for d in range(2):
+                    here = position[b, p, m, d]
+                    v = (
+                        inertia * velocity[b, p, m, d]
+                        + c1 * random_pair[b, 0, p, m, d] * (best_position[b, p, m, d] - here)
+                        + c2 * random_pair[b, 1, p, m, d] * (global_best[b, m, d] - here)
+                    )
+                    v = min(max(v, -reach[d]), reach[d])
+                    velocity[b, p, m, d] = v
+                    position[b, p, m, d] = min(max(here + v, lower[d]), upper[d])

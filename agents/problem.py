@@ -1,0 +1,179 @@
+"""One control step's optimisation problem (6) for a batch of robots, and its cost (5).
+
+Batch axis B is robots: the in-process loop solves all M robots at once, an agent process
+solves B = 1. Every operation is elementwise along B and the particle axis P, and every sum runs
+in a fixed order, so a robot's numbers do not depend on the batch it is solved in.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from agents.kernels import cost_batch
+from world.errors import desired_points, heading_error, rotate_into_robot
+from world.model import predict_euler
+from world.scenario import Scenario
+
+
+@dataclass(frozen=True)
+class StepProblem:
+    """What robots `robots` know at t_k: their states, their neighbours' states, the schedule.
+
+    state: (B, 3); nbr_state: (B, K, 3); nbr_weight: (B, K) 1 real / 0 padding; mu: (B,);
+    reference: (B, N + 1, 3) X_r at t_k + m dt; own_offset: (B, N + 1, 2);
+    nbr_offset: (B, K, N + 1, 2); q: (3,) diag Q; r: (2,) diag R.
+    """
+
+    robots: tuple[int, ...]
+    state: np.ndarray
+    nbr_state: np.ndarray
+    nbr_weight: np.ndarray
+    mu: np.ndarray
+    reference: np.ndarray
+    own_offset: np.ndarray
+    nbr_offset: np.ndarray
+    q: np.ndarray
+    r: np.ndarray
+    dt_s: float
+    v_max_mps: float
+    omega_max_radps: float
+
+    @property
+    def horizon_steps(self) -> int:
+        return self.reference.shape[1] - 1
+
+
+def step_problem(
+    scenario: Scenario, k: int, states: np.ndarray, robots: tuple[int, ...]
+) -> StepProblem:
+    """Build the step-k problem of `robots` from the states of all robots (M, 3).
+
+    Only the rows of `robots` and their neighbours are read, so an agent may leave the other
+    rows unknown.
+    """
+    nbr_index, nbr_weight = scenario.neighbor_table()
+    rows = np.asarray(robots, dtype=np.intp)
+    times = scenario.horizon_times(k)
+    offsets = scenario.offsets_at(times)  # (N + 1, M, 2)
+    reference = scenario.reference.sample(times)  # (N + 1, 3)
+    idx = nbr_index[rows]  # (B, K)
+    weight = nbr_weight[rows]
+    # Padding slots read robot 0, which an agent may not know: zero them, never NaN * 0.
+    nbr_state = np.where(weight[..., None] > 0, states[idx], 0.0)
+    return StepProblem(
+        robots=tuple(int(j) for j in robots),
+        state=states[rows].copy(),
+        nbr_state=nbr_state,
+        nbr_weight=weight,
+        mu=scenario.mu[rows],
+        reference=np.broadcast_to(reference, (len(rows), *reference.shape)).copy(),
+        own_offset=np.moveaxis(offsets[:, rows], 0, 1).copy(),
+        nbr_offset=np.moveaxis(offsets[:, idx], 0, 2).copy(),
+        q=np.asarray(scenario.mpc.q, dtype=float),
+        r=np.asarray(scenario.mpc.r, dtype=float),
+        dt_s=scenario.run.dt_s,
+        v_max_mps=scenario.model.v_max_mps,
+        omega_max_radps=scenario.model.omega_max_radps,
+    )
+
+
+@dataclass(frozen=True)
+class Neighbourhood:
+    """The neighbours' predicted trajectories for one generation, reduced to what the cost needs.
+
+    desired: (B, N + 1, 2) X_jd at each predicted time; nbr_theta: (B, K, N + 1); gain: (B,)
+    N_j + mu_j.
+    """
+
+    desired: np.ndarray
+    nbr_theta: np.ndarray
+    gain: np.ndarray
+
+
+def neighbourhood(problem: StepProblem, nbr_plans: np.ndarray) -> Neighbourhood:
+    """Roll the neighbours' exchanged plans (B, K, N, 2) out from their current states."""
+    x, y, theta = predict_euler(problem.nbr_state, nbr_plans, problem.dt_s)
+    desired = desired_points(
+        np.stack([x, y], axis=-1),
+        problem.nbr_offset,
+        problem.nbr_weight,
+        problem.reference[..., :2],
+        problem.mu,
+        problem.own_offset,
+    )
+    gain = problem.nbr_weight.sum(axis=1) + problem.mu
+    return Neighbourhood(desired=desired, nbr_theta=theta, gain=gain)
+
+
+def horizon_sum(values: np.ndarray) -> np.ndarray:
+    """Sum over the last axis strictly left to right (the same bits for any batch shape)."""
+    return np.cumsum(values, axis=-1)[..., -1]
+
+
+def plan_costs(problem: StepProblem, nbh: Neighbourhood, plans: np.ndarray) -> np.ndarray:
+    """J_j (5) of candidate plans (B, P, N, 2) -> (B, P), compiled (see plan_costs_numpy)."""
+    out = np.empty(plans.shape[:2])
+    cost_batch(
+        problem.state,
+        np.ascontiguousarray(plans, dtype=float),
+        nbh.desired,
+        nbh.nbr_theta,
+        problem.nbr_weight,
+        np.ascontiguousarray(problem.reference[..., 2]),
+        problem.mu,
+        nbh.gain,
+        problem.q,
+        problem.r,
+        problem.dt_s,
+        out,
+    )
+    return out
+
+
+def plan_costs_numpy(problem: StepProblem, nbh: Neighbourhood, plans: np.ndarray) -> np.ndarray:
+    """J_j (5) of candidate plans (B, P, N, 2) -> (B, P): the vectorised reference.
+
+    J = sum_{m=1..N} (e_m^T Q e_m + u_{m-1}^T R u_{m-1}) dt + 1/2 e_N^T e_N.
+    """
+    errors = predicted_errors(problem, nbh, plans)
+    e_x, e_y, e_theta = errors
+    q = problem.q
+    running = q[0] * e_x**2 + q[1] * e_y**2 + q[2] * e_theta**2
+    if problem.r.any():
+        running = running + problem.r[0] * plans[..., 0] ** 2 + problem.r[1] * plans[..., 1] ** 2
+    terminal = 0.5 * (e_x[..., -1] ** 2 + e_y[..., -1] ** 2 + e_theta[..., -1] ** 2)
+    return horizon_sum(running) * problem.dt_s + terminal
+
+
+def predicted_errors(
+    problem: StepProblem, nbh: Neighbourhood, plans: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Predicted e_x, e_y, e_theta at m = 1..N of plans (B, P, N, 2), each (B, P, N)."""
+    x, y, theta = predict_euler(problem.state[:, None], plans, problem.dt_s)
+    x, y, theta = x[..., 1:], y[..., 1:], theta[..., 1:]
+    gain = nbh.gain[:, None, None]
+    z_x = gain * (nbh.desired[:, None, 1:, 0] - x)
+    z_y = gain * (nbh.desired[:, None, 1:, 1] - y)
+    width = nbh.nbr_theta.shape[1]
+    e_theta = heading_error(
+        theta,
+        problem.reference[:, None, 1:, 2],
+        problem.mu[:, None, None],
+        [nbh.nbr_theta[:, k, None, 1:] for k in range(width)],
+        [problem.nbr_weight[:, k, None, None] for k in range(width)],
+    )
+    e_x, e_y = rotate_into_robot(z_x, z_y, theta)
+    return e_x, e_y, e_theta
+
+
+def terminal_lateral_error(
+    problem: StepProblem, nbh: Neighbourhood, plans: np.ndarray
+) -> np.ndarray:
+    """e_jy(t_k + T) of plans (B, P, N, 2) -> (B, P): what the repair drives to zero."""
+    x, y, theta = predict_euler(problem.state[:, None], plans, problem.dt_s)
+    gain = nbh.gain[:, None]
+    dx = nbh.desired[:, None, -1, 0] - x[..., -1]
+    dy = nbh.desired[:, None, -1, 1] - y[..., -1]
+    return gain * (-np.sin(theta[..., -1]) * dx + np.cos(theta[..., -1]) * dy)

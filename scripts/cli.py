@@ -1,0 +1,88 @@
+"""Command-line plumbing shared by the scripts: scenario options, clean errors, a progress bar."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+from typing import NoReturn, TextIO
+
+from world.scenario import (
+    Scenario,
+    ScenarioError,
+    default_scenario,
+    load_scenario,
+    with_overrides,
+)
+
+EXIT_BAD_INPUT = 2
+
+
+def fail(message: str) -> NoReturn:
+    """Print one line naming the problem and exit with code 2 (never a traceback)."""
+    print(f"error: {message}", file=sys.stderr)
+    raise SystemExit(EXIT_BAD_INPUT)
+
+
+def add_scenario_arguments(parser: argparse.ArgumentParser) -> None:
+    group = parser.add_argument_group("scenario")
+    group.add_argument("--scenario", type=Path, help="TOML scenario file (default: the paper's)")
+    group.add_argument(
+        "--robots", type=int, help="no file: a default N-robot scenario (polygon, ring graph)"
+    )
+    group.add_argument("--seed", type=int, help="override run.seed")
+    group.add_argument("--duration", type=float, help="override run.duration_s (seconds)")
+    group.add_argument("--no-repair", action="store_true", help="override ccpso.repair = false")
+    group.add_argument("--optimizer", choices=("ccpso", "sqp"), help="override mpc.optimizer")
+
+
+def scenario_from_args(args: argparse.Namespace) -> Scenario:
+    """The scenario the options describe; a bad one exits with code 2 and a one-line message."""
+    try:
+        if args.scenario is not None and args.robots is not None:
+            raise ScenarioError("--scenario and --robots: give one or the other, not both")
+        if args.scenario is not None:
+            scenario = load_scenario(args.scenario)
+        else:
+            scenario = default_scenario(5 if args.robots is None else args.robots)
+        return with_overrides(
+            scenario,
+            seed=args.seed,
+            duration_s=args.duration,
+            repair=False if args.no_repair else None,
+            optimizer=args.optimizer,
+        )
+    except ScenarioError as exc:
+        fail(str(exc))
+
+
+class ProgressBar:
+    """A one-line progress bar on stderr, redrawn at most 10 times a second."""
+
+    def __init__(self, total: int, label: str, stream: TextIO = sys.stderr) -> None:
+        self.total = max(1, total)
+        self.label = label
+        self.stream = stream
+        self.start = time.perf_counter()
+        self.last_draw = 0.0
+        self.enabled = stream.isatty() or "pytest" not in sys.modules
+
+    def update(self, done: int, extra: str = "") -> None:
+        now = time.perf_counter()
+        if not self.enabled or (now - self.last_draw < 0.1 and done < self.total):
+            return
+        self.last_draw = now
+        width = 30
+        filled = int(width * done / self.total)
+        elapsed = now - self.start
+        self.stream.write(
+            f"\r{self.label} [{'#' * filled}{'.' * (width - filled)}] {done}/{self.total}"
+            f" {elapsed:6.1f}s {extra}"
+        )
+        self.stream.flush()
+
+    def close(self) -> None:
+        if self.enabled:
+            self.stream.write("\n")
+            self.stream.flush()

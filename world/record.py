@@ -1,0 +1,143 @@
+"""The run record: what a run did, in one .npz file that anyone can recompute e(t) and E_T from."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, fields
+from pathlib import Path
+
+import numpy as np
+
+from world.errors import error_norm, performance_index, robot_errors
+from world.scenario import Scenario, scenario_from_json
+
+
+@dataclass(frozen=True)
+class RunRecord:
+    """Arrays of one run, K steps, M robots, horizon N, L generations.
+
+    t: (K + 1,) s; states: (K + 1, M, 3) true [x, y, theta]; inputs: (K, M, 2) applied [v, omega];
+    plans: (K, M, N, 2) each step's final plan; reference: (K + 1, 3); error: (K + 1,) e(t);
+    error_robot: (K + 1, M, 3) e_j; E_T: () index (18); repaired: (K, M) bool, the plan passed
+    the repair; generations: (K, M) generations run; terminal_residual: (K, M) |e_jy(t_k + T)| of
+    the plan against the neighbours' final bests; cost: (K, M) its cost J_j;
+    cost_history: (K, M, L) global-best cost after each generation (NaN past the last one run);
+    compute_s: (K, M) wall time of each robot's optimisation; deadline_met: (K, M) bool;
+    stale_bests: (K, M) neighbour bests used from an earlier generation than asked for;
+    input_missing: (K, M) bool, the world applied the plan's tail (or a stop) instead;
+    dropped_messages: () bad payloads dropped; scenario: the resolved scenario as JSON.
+    """
+
+    t: np.ndarray
+    states: np.ndarray
+    inputs: np.ndarray
+    plans: np.ndarray
+    reference: np.ndarray
+    error: np.ndarray
+    error_robot: np.ndarray
+    E_T: np.ndarray
+    repaired: np.ndarray
+    generations: np.ndarray
+    terminal_residual: np.ndarray
+    cost: np.ndarray
+    cost_history: np.ndarray
+    compute_s: np.ndarray
+    deadline_met: np.ndarray
+    stale_bests: np.ndarray
+    input_missing: np.ndarray
+    dropped_messages: np.ndarray
+    scenario: str
+
+    def save(self, path: str | Path) -> None:
+        """Write atomically: a reader never sees half a record."""
+        path = Path(path)
+        tmp = path.with_name(path.name + ".partial.npz")
+        np.savez_compressed(tmp, **{f.name: getattr(self, f.name) for f in fields(self)})
+        tmp.replace(path)
+
+    @classmethod
+    def load(cls, path: str | Path) -> RunRecord:
+        with np.load(path, allow_pickle=False) as data:
+            values = {f.name: data[f.name] for f in fields(cls)}
+        values["scenario"] = str(values["scenario"])
+        return cls(**values)
+
+    def resolved_scenario(self) -> Scenario:
+        return scenario_from_json(self.scenario)
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """reference: (K + 1, 3); error_robot: (K + 1, M, 3); error: (K + 1,); E_T: float."""
+
+    reference: np.ndarray
+    error_robot: np.ndarray
+    error: np.ndarray
+    E_T: float
+
+
+def evaluate_states(scenario: Scenario, states: np.ndarray) -> Evaluation:
+    """e_j, e(t) and E_T of true states (K + 1, M, 3), with the pattern in force at each t."""
+    t = np.arange(len(states)) * scenario.run.dt_s
+    reference = scenario.reference.sample(t)
+    nbr_index, nbr_weight = scenario.neighbor_table()
+    errors = robot_errors(
+        states, scenario.offsets_at(t), reference, nbr_index, nbr_weight, scenario.mu
+    )
+    error = error_norm(errors, np.asarray(scenario.mpc.q))
+    return Evaluation(reference, errors, error, performance_index(error, scenario.run.dt_s))
+
+
+def build_record(
+    scenario: Scenario,
+    states: np.ndarray,
+    inputs: np.ndarray,
+    plans: np.ndarray,
+    per_step: dict[str, np.ndarray],
+    dropped_messages: int = 0,
+) -> RunRecord:
+    """Assemble a record; per_step holds the (K, M, ...) arrays named in RunRecord."""
+    evaluation = evaluate_states(scenario, states)
+    steps, robots = inputs.shape[:2]
+    defaults = {
+        "repaired": np.zeros((steps, robots), dtype=bool),
+        "generations": np.zeros((steps, robots), dtype=np.int64),
+        "terminal_residual": np.full((steps, robots), np.nan),
+        "cost": np.full((steps, robots), np.nan),
+        "cost_history": np.full((steps, robots, scenario.ccpso.generations), np.nan),
+        "compute_s": np.zeros((steps, robots)),
+        "deadline_met": np.ones((steps, robots), dtype=bool),
+        "stale_bests": np.zeros((steps, robots), dtype=np.int64),
+        "input_missing": np.zeros((steps, robots), dtype=bool),
+    }
+    unknown = set(per_step) - set(defaults)
+    if unknown:
+        raise KeyError(f"not record fields: {sorted(unknown)}")
+    defaults.update(per_step)
+    return RunRecord(
+        t=np.arange(steps + 1) * scenario.run.dt_s,
+        states=states,
+        inputs=inputs,
+        plans=plans,
+        reference=evaluation.reference,
+        error=evaluation.error,
+        error_robot=evaluation.error_robot,
+        E_T=np.array(evaluation.E_T),
+        dropped_messages=np.array(dropped_messages),
+        scenario=scenario.to_json(),
+        **defaults,
+    )
+
+
+def record_summary(record: RunRecord) -> dict[str, float]:
+    """Headline numbers of a run (json-friendly)."""
+    return json.loads(
+        json.dumps(
+            {
+                "E_T": float(record.E_T),
+                "final_error": float(record.error[-1]),
+                "max_error": float(record.error.max()),
+                "repaired_fraction": float(record.repaired.mean()),
+            }
+        )
+    )
