@@ -51,6 +51,8 @@ class StepResult:
     plan: (B, N, 2) the final global best; cost: (B,) its cost against the neighbours' final
     bests; generations: (B,) generations run; repaired: (B,) the plan passed the repair;
     terminal_residual: (B,) |e_jy(t_k + T)| of the plan against the neighbours' final bests;
+    opening_residual: (B,) the same for the opening plan (the shifted previous plan, before any
+    repair): what the repair had to remove;
     cost_history: (B, L) global-best cost after each generation.
     """
 
@@ -59,6 +61,7 @@ class StepResult:
     generations: np.ndarray
     repaired: np.ndarray
     terminal_residual: np.ndarray
+    opening_residual: np.ndarray
     cost_history: np.ndarray
 
 
@@ -149,18 +152,25 @@ def run_generation(
 
 
 def finish_step(
-    problem: StepProblem, swarm: Swarm, nbr_plans: np.ndarray, cost_history: np.ndarray
+    problem: StepProblem,
+    plan: np.ndarray,
+    opening_plan: np.ndarray,
+    nbr_plans: np.ndarray,
+    generations: int,
+    repaired: np.ndarray,
+    cost_history: np.ndarray,
 ) -> StepResult:
-    """The step's answer: the global best, judged against the neighbours' final bests."""
+    """The step's answer for plan (B, N, 2), judged against the neighbours' final bests."""
     nbh: Neighbourhood = neighbourhood(problem, nbr_plans)
-    plan = swarm.global_best
-    residual = np.abs(terminal_lateral_error(problem, nbh, plan[:, None]))[:, 0]
+    both = np.stack([plan, opening_plan], axis=1)
+    residual = np.abs(terminal_lateral_error(problem, nbh, both))
     cost = plan_costs(problem, nbh, plan[:, None])[:, 0]
     return StepResult(
         plan=plan,
         cost=cost,
-        generations=np.full(len(plan), swarm.generation),
-        repaired=swarm.global_ok.copy(),
-        terminal_residual=residual,
+        generations=np.full(len(plan), generations),
+        repaired=repaired,
+        terminal_residual=residual[:, 0],
+        opening_residual=residual[:, 1],
         cost_history=cost_history,
     )

@@ -67,7 +67,15 @@ def solve_step(
         run_generation(problem, swarm, nbr_plans, config, pair)
         history[:, generation - 1] = swarm.global_cost
         nbr_plans = exchange(generation, swarm.global_best)
-    result = finish_step(problem, swarm, nbr_plans, history)
+    result = finish_step(
+        problem,
+        swarm.global_best.copy(),
+        opening,
+        nbr_plans,
+        swarm.generation,
+        swarm.global_ok.copy(),
+        history,
+    )
     if timing is not None:
         timing.compute_s = time.perf_counter() - start
     return result

@@ -75,6 +75,7 @@ def _per_step_arrays(steps: int, robots: int, generations: int) -> dict[str, np.
         "repaired": np.zeros((steps, robots), dtype=bool),
         "generations": np.zeros((steps, robots), dtype=np.int64),
         "terminal_residual": np.zeros((steps, robots)),
+        "opening_residual": np.zeros((steps, robots)),
         "cost": np.zeros((steps, robots)),
         "cost_history": np.full((steps, robots, generations), np.nan),
         "compute_s": np.zeros((steps, robots)),
@@ -85,6 +86,7 @@ def _store(per_step: dict[str, np.ndarray], k: int, result: StepResult, compute_
     per_step["repaired"][k] = result.repaired
     per_step["generations"][k] = result.generations
     per_step["terminal_residual"][k] = result.terminal_residual
+    per_step["opening_residual"][k] = result.opening_residual
     per_step["cost"][k] = result.cost
     width = min(result.cost_history.shape[1], per_step["cost_history"].shape[2])
     per_step["cost_history"][k, :, :width] = result.cost_history[:, :width]

@@ -20,7 +20,8 @@ class RunRecord:
     plans: (K, M, N, 2) each step's final plan; reference: (K + 1, 3); error: (K + 1,) e(t);
     error_robot: (K + 1, M, 3) e_j; E_T: () index (18); repaired: (K, M) bool, the plan passed
     the repair; generations: (K, M) generations run; terminal_residual: (K, M) |e_jy(t_k + T)| of
-    the plan against the neighbours' final bests; cost: (K, M) its cost J_j;
+    the plan against the neighbours' final bests; opening_residual: (K, M) the same for the
+    opening plan (the shifted previous plan, unrepaired); cost: (K, M) its cost J_j;
     cost_history: (K, M, L) global-best cost after each generation (NaN past the last one run);
     compute_s: (K, M) wall time of each robot's optimisation; deadline_met: (K, M) bool;
     stale_bests: (K, M) neighbour bests used from an earlier generation than asked for;
@@ -39,6 +40,7 @@ class RunRecord:
     repaired: np.ndarray
     generations: np.ndarray
     terminal_residual: np.ndarray
+    opening_residual: np.ndarray
     cost: np.ndarray
     cost_history: np.ndarray
     compute_s: np.ndarray
@@ -103,6 +105,7 @@ def build_record(
         "repaired": np.zeros((steps, robots), dtype=bool),
         "generations": np.zeros((steps, robots), dtype=np.int64),
         "terminal_residual": np.full((steps, robots), np.nan),
+        "opening_residual": np.full((steps, robots), np.nan),
         "cost": np.full((steps, robots), np.nan),
         "cost_history": np.full((steps, robots, scenario.ccpso.generations), np.nan),
         "compute_s": np.zeros((steps, robots)),
