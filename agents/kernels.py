@@ -69,7 +69,7 @@ def _repair_one(state, plan, target, dt, omega_max, at_target_m, work):
         h_y = sin_theta[m] * cos_tail + cos_theta[m] * sin_tail
         c_x = target[0] - x[m]
         c_y = target[1] - y[m]
-        dist = math.hypot(c_x, c_y)
+        dist = math.sqrt(c_x * c_x + c_y * c_y)
         d_x = end_x - x[m]
         d_y = end_y - y[m]
         tail_re = d_x * h_x + d_y * h_y  # D1 cos(beta - S)
@@ -90,13 +90,13 @@ def _repair_one(state, plan, target, dt, omega_max, at_target_m, work):
             a_y = u_y * root - u_x * ratio
             b_x = -(u_x * root - u_y * ratio)
             b_y = -(u_y * root + u_x * ratio)
-            turn_first = math.atan2(h_x * a_y - h_y * a_x, h_x * a_x + h_y * a_y)
-            turn_second = math.atan2(h_x * b_y - h_y * b_x, h_x * b_x + h_y * b_y)
-            if faces_first and (not faces_second or abs(turn_first) <= abs(turn_second)):
-                turn = turn_first
+            if faces_first:
+                turn = math.atan2(h_x * a_y - h_y * a_x, h_x * a_x + h_y * a_y)
                 has_root = True
-            elif faces_second:
-                turn = turn_second
+            if faces_second:
+                turn_second = math.atan2(h_x * b_y - h_y * b_x, h_x * b_x + h_y * b_y)
+                if not has_root or abs(turn_second) < abs(turn):
+                    turn = turn_second
                 has_root = True
         if has_root:
             needed = omega_old + turn / dt
@@ -233,3 +233,35 @@ def pso_move(
                     v = min(max(v, -reach[d]), reach[d])
                     velocity[b, p, m, d] = v
                     position[b, p, m, d] = min(max(here + v, lower[d]), upper[d])
+
+
+@njit(cache=True)
+def neighbourhood_batch(
+    nbr_state, nbr_plans, nbr_weight, nbr_offset, ref_xy, mu, own_offset, dt, desired, nbr_theta
+):
+    """Roll the neighbours' plans out and reduce them to X_jd (14) and their headings.
+
+    nbr_state (B, K, 3); nbr_plans (B, K, N, 2); nbr_weight (B, K); nbr_offset (B, K, N + 1, 2);
+    ref_xy (B, N + 1, 2); mu (B,); own_offset (B, N + 1, 2); writes desired (B, N + 1, 2) and
+    nbr_theta (B, K, N + 1). Neighbours are summed in slot order.
+    """
+    batch, width, steps = nbr_plans.shape[0], nbr_plans.shape[1], nbr_plans.shape[2]
+    work = _scratch(steps)
+    x, y, theta, cos_theta, sin_theta = work[0], work[1], work[2], work[3], work[4]
+    for b in range(batch):
+        gain = mu[b]
+        for k in range(width):
+            gain += nbr_weight[b, k]
+        for m in range(steps + 1):
+            desired[b, m, 0] = mu[b] * ref_xy[b, m, 0]
+            desired[b, m, 1] = mu[b] * ref_xy[b, m, 1]
+        for k in range(width):
+            _rollout(nbr_state[b, k], nbr_plans[b, k], dt, x, y, theta, cos_theta, sin_theta)
+            w = nbr_weight[b, k]
+            for m in range(steps + 1):
+                nbr_theta[b, k, m] = theta[m]
+                desired[b, m, 0] += w * (x[m] - nbr_offset[b, k, m, 0])
+                desired[b, m, 1] += w * (y[m] - nbr_offset[b, k, m, 1])
+        for m in range(steps + 1):
+            desired[b, m, 0] = desired[b, m, 0] / gain + own_offset[b, m, 0]
+            desired[b, m, 1] = desired[b, m, 1] / gain + own_offset[b, m, 1]

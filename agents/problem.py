@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agents.kernels import cost_batch
+from agents.kernels import cost_batch, neighbourhood_batch
 from world.errors import desired_points, heading_error, rotate_into_robot
 from world.model import predict_euler
 from world.scenario import Scenario
@@ -93,7 +93,28 @@ class Neighbourhood:
 
 
 def neighbourhood(problem: StepProblem, nbr_plans: np.ndarray) -> Neighbourhood:
-    """Roll the neighbours' exchanged plans (B, K, N, 2) out from their current states."""
+    """Roll the neighbours' plans (B, K, N, 2) out from their current states (compiled)."""
+    batch, width, steps = nbr_plans.shape[:3]
+    desired = np.empty((batch, steps + 1, 2))
+    nbr_theta = np.empty((batch, width, steps + 1))
+    neighbourhood_batch(
+        problem.nbr_state,
+        np.ascontiguousarray(nbr_plans, dtype=float),
+        problem.nbr_weight,
+        problem.nbr_offset,
+        np.ascontiguousarray(problem.reference[..., :2]),
+        problem.mu,
+        problem.own_offset,
+        problem.dt_s,
+        desired,
+        nbr_theta,
+    )
+    gain = problem.nbr_weight.sum(axis=1) + problem.mu
+    return Neighbourhood(desired=desired, nbr_theta=nbr_theta, gain=gain)
+
+
+def neighbourhood_numpy(problem: StepProblem, nbr_plans: np.ndarray) -> Neighbourhood:
+    """The vectorised reference of neighbourhood."""
     x, y, theta = predict_euler(problem.nbr_state, nbr_plans, problem.dt_s)
     desired = desired_points(
         np.stack([x, y], axis=-1),
