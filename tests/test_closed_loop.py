@@ -1,0 +1,100 @@
+"""The in-process closed loop: determinism, a record anyone can recompute, kernels = reference."""
+
+from __future__ import annotations
+
+from dataclasses import fields
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from agents.ccpso import init_swarm
+from agents.controller import robot_rng
+from agents.inprocess import run_inprocess
+from agents.problem import (
+    neighbourhood,
+    neighbourhood_numpy,
+    plan_costs,
+    plan_costs_numpy,
+    step_problem,
+)
+from world.errors import error_norm, performance_index, robot_errors
+from world.record import RunRecord
+from world.scenario import Scenario, default_scenario, scenario_from_dict
+
+
+def small_scenario(robots: int = 3, duration_s: float = 2.0, **ccpso: object) -> Scenario:
+    data = default_scenario(robots).to_dict()
+    data["run"]["duration_s"] = duration_s
+    data["ccpso"].update({"particles": 12, "generations": 15, **ccpso})
+    return scenario_from_dict(data)
+
+
+def test_same_seed_gives_bit_identical_records() -> None:
+    scenario = small_scenario()
+    first = run_inprocess(scenario)
+    second = run_inprocess(scenario)
+    for f in fields(RunRecord):
+        if f.name == "compute_s":  # wall time, the one field that is not deterministic
+            continue
+        np.testing.assert_array_equal(getattr(first, f.name), getattr(second, f.name), f.name)
+
+
+def test_another_seed_gives_another_run() -> None:
+    scenario = small_scenario()
+    other = scenario_from_dict(
+        {**scenario.to_dict(), "run": {**scenario.to_dict()["run"], "seed": 1}}
+    )
+    assert not np.array_equal(run_inprocess(scenario).states, run_inprocess(other).states)
+
+
+def test_record_round_trips_and_recomputes_from_states_reference_and_scenario(
+    tmp_path: Path,
+) -> None:
+    record = run_inprocess(small_scenario(robots=5, duration_s=3.0))
+    path = tmp_path / "run.npz"
+    record.save(path)
+    loaded = RunRecord.load(path)
+    scenario = loaded.resolved_scenario()
+    steps = scenario.step_count
+    assert loaded.states.shape == (steps + 1, 5, 3)
+    assert loaded.plans.shape == (steps, 5, scenario.mpc.horizon_steps, 2)
+    # Recompute e(t) and E_T with nothing but states, reference and the scenario's JSON.
+    t = np.arange(steps + 1) * scenario.run.dt_s
+    index, weight = scenario.neighbor_table()
+    errors = robot_errors(
+        loaded.states, scenario.offsets_at(t), loaded.reference, index, weight, scenario.mu
+    )
+    error = error_norm(errors, np.array(scenario.mpc.q))
+    np.testing.assert_allclose(error, loaded.error, rtol=1e-12)
+    assert performance_index(error, scenario.run.dt_s) == pytest.approx(float(loaded.E_T))
+    np.testing.assert_array_equal(loaded.inputs, loaded.plans[:, :, 0])
+    v, omega = loaded.inputs[..., 0], loaded.inputs[..., 1]
+    assert v.min() >= 0 and v.max() <= scenario.model.v_max_mps
+    assert np.abs(omega).max() <= scenario.model.omega_max_radps
+
+
+def test_compiled_cost_and_neighbourhood_match_the_vectorised_reference() -> None:
+    scenario = default_scenario()
+    rng = np.random.default_rng(5)
+    states = np.array(scenario.initial) + rng.normal(scale=0.3, size=(5, 3))
+    problem = step_problem(scenario, 240, states, tuple(range(5)))  # straddles the switch at 50 s
+    rngs = [robot_rng(0, j) for j in range(5)]
+    uniform = np.stack([g.random((50, 10, 2)) for g in rngs])
+    swarm = init_swarm(problem, uniform, None)
+    nbr_plans = np.stack([swarm.position[:, 1], swarm.position[:, 2]], axis=1)
+    fast, slow = neighbourhood(problem, nbr_plans), neighbourhood_numpy(problem, nbr_plans)
+    np.testing.assert_allclose(fast.desired, slow.desired, atol=1e-12)
+    np.testing.assert_allclose(fast.nbr_theta, slow.nbr_theta, atol=1e-12)
+    np.testing.assert_allclose(
+        plan_costs(problem, fast, swarm.position),
+        plan_costs_numpy(problem, slow, swarm.position),
+        rtol=1e-11,
+    )
+
+
+def test_sparse_graph_with_padding_runs() -> None:
+    data = small_scenario(robots=4).to_dict()
+    data["robots"]["neighbors"] = [[1], [0, 2, 3], [1], [1]]
+    record = run_inprocess(scenario_from_dict(data))
+    assert np.all(np.isfinite(record.states))

@@ -1,0 +1,40 @@
+"""Direction of imports: the math imports no transport and no viewer; world imports no agents."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+MATH_MODULES = [
+    "world.model",
+    "world.errors",
+    "world.scenario",
+    "world.reference",
+    "world.record",
+    "world.plant",
+    "agents.problem",
+    "agents.repair",
+    "agents.ccpso",
+    "agents.controller",
+    "agents.inprocess",
+]
+
+
+@pytest.mark.parametrize("module", MATH_MODULES)
+def test_math_modules_import_no_zenoh_no_rerun(module: str) -> None:
+    code = (
+        f"import sys, {module}; "
+        "bad = sorted(m for m in sys.modules if m.split('.')[0] in "
+        "('zenoh', 'rerun', 'rerun_bindings', 'viz', 'msgpack')); "
+        "bad += sorted(m for m in sys.modules if m.split('.')[0] == 'agents') "
+        f"if '{module}'.startswith('world') else []; "
+        "print(','.join(bad))"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True
+    )
+    assert done.stdout.strip() == "", f"{module} pulls in {done.stdout.strip()}"
