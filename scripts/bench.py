@@ -1,0 +1,88 @@
+"""Benchmarks: CCPSO generation cost, the paper's scenario in one process; they measure only."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+
+from agents.controller import robot_rng, solve_step
+from agents.inprocess import run_inprocess
+from agents.problem import step_problem
+from world.scenario import Scenario, default_scenario, with_overrides
+
+
+def generation_us_single_robot(scenario: Scenario, steps: int = 20) -> float:
+    """Mean wall time of one generation of one robot's swarm (B = 1), microseconds.
+
+    The robot solves real problems: the states of an in-process run of the scenario, with its
+    neighbours' plans of that run held fixed (no transport in the measurement).
+    """
+    warmup = with_overrides(scenario, duration_s=steps * scenario.run.dt_s)
+    record = run_inprocess(warmup)
+    index, weight = scenario.neighbor_table()
+    robot = 0
+    rng = robot_rng(scenario.run.seed, robot)
+    total_s = 0.0
+    generations = 0
+    for k in range(steps):
+        problem = step_problem(scenario, k, record.states[k], (robot,))
+        neighbours = np.where(weight[robot, :, None, None] > 0, record.plans[k][index[robot]], 0.0)
+
+        def exchange(number: int, plans: np.ndarray, nbr: np.ndarray = neighbours) -> np.ndarray:
+            return nbr[None]
+
+        previous = record.plans[k - 1][robot : robot + 1] if k else np.zeros((1, 10, 2))
+        start = time.perf_counter()
+        result = solve_step(scenario, problem, previous, [rng], exchange)
+        total_s += time.perf_counter() - start
+        generations += int(result.generations[0])
+    return total_s / generations * 1e6
+
+
+def inprocess_run(scenario: Scenario) -> dict[str, float]:
+    start = time.perf_counter()
+    record = run_inprocess(scenario)
+    wall_s = time.perf_counter() - start
+    sim_s = scenario.step_count * scenario.run.dt_s
+    robot_generations = int(record.generations.sum())
+    return {
+        "wall_s": wall_s,
+        "simulated_s": sim_s,
+        "real_time_factor": sim_s / wall_s,
+        "us_per_robot_generation_batched": wall_s / robot_generations * 1e6,
+        "E_T": float(record.E_T),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m scripts.bench", description=__doc__)
+    parser.add_argument(
+        "--quick", action="store_true", help="a 20 s scenario instead of the paper's 100 s"
+    )
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    args = parser.parse_args(argv)
+    scenario = default_scenario()
+    if args.quick:
+        scenario = with_overrides(scenario, duration_s=20.0)
+    run_inprocess(with_overrides(scenario, duration_s=scenario.run.dt_s))  # compile, load caches
+    results = {"generation_us_one_robot": generation_us_single_robot(scenario)}
+    results.update({f"inprocess_{k}": v for k, v in inprocess_run(scenario).items()})
+    if args.json:
+        print(json.dumps(results, indent=2))
+    else:
+        us = results["generation_us_one_robot"]
+        print(f"one robot, 50 particles, N = 10, repair on: {us:.0f} us / generation")
+        print(
+            f"in-process, {results['inprocess_simulated_s']:.0f} s scenario, 5 robots: "
+            f"{results['inprocess_wall_s']:.1f} s wall "
+            f"({results['inprocess_real_time_factor']:.1f}x real time, "
+            f"{results['inprocess_us_per_robot_generation_batched']:.0f} us per robot-generation)"
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
