@@ -60,10 +60,12 @@ def solve_step(
     swarm = init_swarm(problem, uniform, opening if config.warm_start else None)
     nbr_plans = exchange(0, opening)
     history = np.full((len(rngs), config.generations), np.nan)
+    pair = np.empty((len(rngs), 2, particles, steps, 2))  # R1, R2 of (9b), drawn per generation
     for generation in range(1, config.generations + 1):
         if stop_early is not None and generation > 1 and stop_early(generation):
             break
-        pair = np.stack([rng.random((2, particles, steps, 2)) for rng in rngs])
+        for row, rng in enumerate(rngs):
+            rng.random(out=pair[row])
         run_generation(problem, swarm, nbr_plans, config, pair)
         history[:, generation - 1] = swarm.global_cost
         nbr_plans = exchange(generation, swarm.global_best)
