@@ -117,7 +117,12 @@ def run_generation(
     nbh = neighbourhood(problem, nbr_plans)
     if config.repair:
         repaired = repair_plans(
-            problem.state, swarm.position, nbh.desired[:, -1], problem.dt_s, problem.omega_max_radps
+            problem.state,
+            swarm.position,
+            nbh.desired[:, -1],
+            problem.dt_s,
+            problem.omega_max_radps,
+            at_target_m=config.at_target_m,
         )
         swarm.position = repaired.plans
         ok = repaired.ok

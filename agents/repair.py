@@ -28,7 +28,13 @@ class RepairResult:
 
 
 def repair_plans(
-    state: np.ndarray, plans: np.ndarray, target_xy: np.ndarray, dt_s: float, omega_max_radps: float
+    state: np.ndarray,
+    plans: np.ndarray,
+    target_xy: np.ndarray,
+    dt_s: float,
+    omega_max_radps: float,
+    *,
+    at_target_m: float = AT_TARGET_M,
 ) -> RepairResult:
     """Compiled repair of plans (B, P, N, 2) from states (B, 3) towards targets (B, 2).
 
@@ -43,7 +49,7 @@ def repair_plans(
         np.ascontiguousarray(target_xy, dtype=float),
         float(dt_s),
         float(omega_max_radps),
-        AT_TARGET_M,
+        float(at_target_m),
         ok,
         stages,
     )

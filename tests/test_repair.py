@@ -103,3 +103,15 @@ def test_target_behind_needs_the_whole_horizon_or_fails() -> None:
     assert behind.stages[0, 0] >= 9
     _, e_y = _terminal_errors(state[0], behind.plans[0, 0], np.array([-1.0, 0.0]))
     assert (abs(e_y) <= 1e-9) == bool(behind.ok[0, 0])
+
+
+def test_a_plan_ending_within_the_tolerance_counts_as_met_and_is_kept() -> None:
+    state = np.array([[0.0, 0.0, 0.0]])
+    plan = np.tile([0.25, 0.0], (1, 1, 10, 1))  # ends at (0.5, 0)
+    near = np.array([[0.5, 0.008]])
+    kept = repair_plans(state, plan, near, DT_S, OMEGA_MAX, at_target_m=0.01)
+    assert kept.ok[0, 0] and kept.stages[0, 0] == 0
+    np.testing.assert_array_equal(kept.plans, plan)
+    exact = repair_plans(state, plan, near, DT_S, OMEGA_MAX)  # the default tolerance is 1e-9
+    assert exact.ok[0, 0] and exact.stages[0, 0] >= 1
+    assert abs(_terminal_errors(state[0], exact.plans[0, 0], near[0])[1]) <= 1e-9

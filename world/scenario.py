@@ -60,9 +60,12 @@ class CcpsoConfig:
     repair: bool = True
     warm_start: bool = True
     # |velocity| <= velocity_clamp * (box width) per dimension; the paper gives none.
-    velocity_clamp: float = 0.2
+    velocity_clamp: float = 0.1
     # Re-evaluate personal and global bests against the neighbours' current bests each generation.
     reevaluate_bests: bool = True
+    # A plan whose terminal point is this close to X_jd counts as meeting e_jy = 0 (SPEC's
+    # degenerate case: there the heading towards X_jd is ill-defined).
+    at_target_m: float = 0.01
 
 
 @dataclass(frozen=True)
@@ -433,6 +436,8 @@ def _check_ccpso(c: CcpsoConfig) -> None:
         raise ScenarioError(f"ccpso.w_min: must be <= w_max = {c.w_max!r}, got {c.w_min!r}")
     if c.c1 < 0 or c.c2 < 0:
         raise ScenarioError(f"ccpso.c1, c2: must be >= 0, got {c.c1!r}, {c.c2!r}")
+    if c.at_target_m < 0:
+        raise ScenarioError(f"ccpso.at_target_m: must be >= 0, got {c.at_target_m!r}")
     if not 0 < c.velocity_clamp <= 1:
         raise ScenarioError(f"ccpso.velocity_clamp: must be in (0, 1], got {c.velocity_clamp!r}")
 
