@@ -1,0 +1,301 @@
+"""The SQP baseline of Section IV-B: each robot solves problem (6) once per step with SLSQP."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+import warnings
+
+import numpy as np
+from numba import njit
+from scipy.optimize import minimize
+
+from agents.ccpso import StepResult, finish_step, shifted_plan
+from agents.controller import Exchange, StepTiming
+from agents.problem import Neighbourhood, StepProblem, neighbourhood
+from world.scenario import Scenario
+
+# A step's time is bounded by the iteration count; from the warm start SLSQP needs ~30 on the
+# paper's scenario, and 100 was never reached in a measured sample of 450 step problems.
+MAX_ITERATIONS = 100
+# SLSQP starts from an identity Hessian and its ftol is absolute; J_j is ~1e-4 near the
+# formation. Scaling J by 1e3 cut iterations to the optimum about 4x on that sample; 1e4 and
+# more let the equality constraint slip (the merit function's balance), so 1e3 it is.
+COST_SCALE = 1e3
+FTOL = 1e-9  # on COST_SCALE * J_j
+# |e_jy(t_k + T)| below this (metres, times the gain N_j + mu_j) counts as meeting the constraint.
+FEASIBLE_TOL = 1e-6
+
+
+@dataclasses.dataclass(frozen=True)
+class RobotSolve:
+    """One robot's SLSQP answer: plan (N, 2) inside the box, iterations, residual, history."""
+
+    plan: np.ndarray
+    iterations: int
+    residual: float
+    cost_history: np.ndarray
+
+
+def solve_step_sqp(
+    scenario: Scenario,
+    problem: StepProblem,
+    previous_plans: np.ndarray,
+    exchange: Exchange,
+    *,
+    timing: StepTiming | None = None,
+    max_iterations: int = MAX_ITERATIONS,
+) -> StepResult:
+    """Solve problem (6) for every robot of `problem` with SLSQP, plans exchanged once per step.
+
+    previous_plans: (B, N, 2) each robot's final plan of the previous step (zeros at k = 0).
+    Each robot optimises against its neighbours' opening plans (their shifted previous plans,
+    exchange 0), warm-started from its own; the solutions are exchanged once (exchange 1) and
+    the result is judged against them. Batch-agnostic: B = M in one process, B = 1 in an agent.
+    generations reports SLSQP iterations; repaired, whether |e_jy(t_k + T)| <= FEASIBLE_TOL
+    against the neighbour plans the robot solved with; cost_history: (B, L) the cost after each
+    iteration, NaN-padded to L = ccpso.generations.
+    """
+    start = time.perf_counter()
+    opening = shifted_plan(previous_plans)
+    nbr_plans = exchange(0, opening)
+    nbh = neighbourhood(problem, nbr_plans)
+    width = scenario.ccpso.generations
+    plans = np.empty_like(opening)
+    iterations = np.zeros(len(opening), dtype=np.int64)
+    repaired = np.zeros(len(opening), dtype=bool)
+    history = np.full((len(opening), width), np.nan)
+    for b in range(len(opening)):
+        solved = solve_robot(
+            robot_problem(problem, b), robot_neighbourhood(nbh, b), opening[b], max_iterations
+        )
+        plans[b] = solved.plan
+        iterations[b] = solved.iterations
+        repaired[b] = solved.residual <= FEASIBLE_TOL
+        count = min(width, len(solved.cost_history))
+        history[b, :count] = solved.cost_history[:count]
+    final_nbr_plans = exchange(1, plans)
+    result = finish_step(problem, plans, opening, final_nbr_plans, 0, repaired, history)
+    result = dataclasses.replace(result, generations=iterations)
+    if timing is not None:
+        timing.compute_s = time.perf_counter() - start
+    return result
+
+
+def robot_problem(problem: StepProblem, b: int) -> StepProblem:
+    """Row b of a batch problem as a batch of one (every array keeps its leading axis)."""
+    rows = slice(b, b + 1)
+    arrays = {
+        f.name: getattr(problem, f.name)[rows]
+        for f in dataclasses.fields(problem)
+        if f.name not in ("robots", "q", "r", "dt_s", "v_max_mps", "omega_max_radps")
+    }
+    return dataclasses.replace(problem, robots=(problem.robots[b],), **arrays)
+
+
+def robot_neighbourhood(nbh: Neighbourhood, b: int) -> Neighbourhood:
+    rows = slice(b, b + 1)
+    return Neighbourhood(
+        desired=nbh.desired[rows], nbr_theta=nbh.nbr_theta[rows], gain=nbh.gain[rows]
+    )
+
+
+def solve_robot(
+    problem: StepProblem, nbh: Neighbourhood, warm_plan: np.ndarray, max_iterations: int
+) -> RobotSolve:
+    """min J_j(u) s.t. 0 <= v <= V_max, |omega| <= Omega_max, e_jy(t_k + T) = 0; B = 1.
+
+    warm_plan: (N, 2) the start point (clipped into the box). The returned plan is SLSQP's last
+    iterate clipped into the box (SLSQP may step outside its bounds by round-off).
+    """
+    steps = warm_plan.shape[0]
+    lower = np.tile([0.0, -problem.omega_max_radps], steps)
+    upper = np.tile([problem.v_max_mps, problem.omega_max_radps], steps)
+    oracle = _Oracle(problem, nbh)
+    x0 = np.clip(warm_plan.reshape(-1), lower, upper)
+    history: list[float] = []
+
+    def record(xk: np.ndarray) -> None:
+        history.append(oracle(xk)[0])
+
+    with warnings.catch_warnings():
+        # Bounds may be touched by round-off; the result is clipped below.
+        warnings.simplefilter("ignore", RuntimeWarning)
+        solution = minimize(
+            lambda x: COST_SCALE * oracle(x)[0],
+            x0,
+            jac=lambda x: COST_SCALE * oracle(x)[1],
+            method="SLSQP",
+            bounds=list(zip(lower, upper, strict=True)),
+            constraints=[
+                {"type": "eq", "fun": lambda x: oracle(x)[2], "jac": lambda x: oracle(x)[3]}
+            ],
+            callback=record,
+            options={"maxiter": max_iterations, "ftol": FTOL},
+        )
+    x = solution.x if np.all(np.isfinite(solution.x)) else x0
+    x = np.clip(x, lower, upper)
+    residual = abs(float(oracle(x)[2][0]))
+    return RobotSolve(
+        plan=x.reshape(steps, 2),
+        iterations=int(solution.nit),
+        residual=residual,
+        cost_history=np.asarray(history),
+    )
+
+
+class _Oracle:
+    """Cost J_j, its gradient, e_jy(t_k + T) and its gradient at a flat plan x (2N,).
+
+    All four come from one compiled pass (cost_and_gradients), which the tests hold to
+    agents.problem's plan_costs and terminal_lateral_error (values) and to central differences
+    of them (gradients). The last point asked for is cached: SLSQP asks for f, grad f, c and
+    grad c at the same x.
+    """
+
+    def __init__(self, problem: StepProblem, nbh: Neighbourhood) -> None:
+        self.args = robot_arrays(problem, nbh)
+        self.key: bytes | None = None
+        self.value: tuple[float, np.ndarray, np.ndarray, np.ndarray] | None = None
+
+    def __call__(self, x: np.ndarray) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
+        key = x.tobytes()
+        if key != self.key or self.value is None:
+            plan = np.array(x, dtype=float).reshape(-1, 2)
+            cost_grad = np.empty_like(plan)
+            lateral_grad = np.empty_like(plan)
+            cost, lateral = cost_and_gradients(plan, *self.args, cost_grad, lateral_grad)
+            self.value = (
+                cost,
+                cost_grad.reshape(-1),
+                np.array([lateral]),
+                lateral_grad.reshape(1, -1),
+            )
+            self.key = key
+        return self.value
+
+
+def robot_arrays(problem: StepProblem, nbh: Neighbourhood) -> tuple:
+    """The arguments of cost_and_gradients after the plan, for a batch-of-one problem."""
+    return (
+        np.ascontiguousarray(problem.state[0]),
+        np.ascontiguousarray(nbh.desired[0]),
+        np.ascontiguousarray(nbh.nbr_theta[0]),
+        np.ascontiguousarray(problem.nbr_weight[0]),
+        np.ascontiguousarray(problem.reference[0, :, 2]),
+        float(problem.mu[0]),
+        float(nbh.gain[0]),
+        np.asarray(problem.q, dtype=float),
+        np.asarray(problem.r, dtype=float),
+        float(problem.dt_s),
+    )
+
+
+_TWO_PI = 2.0 * math.pi
+
+
+@njit(cache=True, inline="always")
+def _wrap(angle: float) -> float:
+    return angle - _TWO_PI * math.ceil((angle - math.pi) / _TWO_PI)
+
+
+@njit(cache=True)
+def cost_and_gradients(
+    plan, state, desired, nbr_theta, nbr_weight, ref_theta, mu, gain, q, r, dt, cost_grad, lat_grad
+):
+    """J_j (5) and e_jy(t_k + T) of one plan (N, 2), with their gradients by the adjoint.
+
+    state (3,); desired (N + 1, 2) X_jd; nbr_theta (K, N + 1); nbr_weight (K,); ref_theta
+    (N + 1,); mu, gain = N_j + mu_j scalars; q (3,), r (2,). Writes dJ/du and de_jy/du into
+    cost_grad and lat_grad (N, 2); returns (J, e_jy). The value is the arithmetic of
+    agents.kernels.cost_batch; the angle wrap is differentiated as the identity (a.e.).
+    """
+    steps = plan.shape[0]
+    x = np.empty(steps + 1)
+    y = np.empty(steps + 1)
+    theta = np.empty(steps + 1)
+    cos_theta = np.empty(steps + 1)
+    sin_theta = np.empty(steps + 1)
+    x[0] = state[0]
+    y[0] = state[1]
+    theta[0] = state[2]
+    for m in range(steps):
+        cos_theta[m] = math.cos(theta[m])
+        sin_theta[m] = math.sin(theta[m])
+        theta[m + 1] = theta[m] + plan[m, 1] * dt
+        x[m + 1] = x[m] + plan[m, 0] * dt * cos_theta[m]
+        y[m + 1] = y[m] + plan[m, 0] * dt * sin_theta[m]
+    cos_theta[steps] = math.cos(theta[steps])
+    sin_theta[steps] = math.sin(theta[steps])
+    # Partials of J in x_m, y_m, theta_m (m = 1..N), chained through the rollout afterwards.
+    g_x = np.zeros(steps + 1)
+    g_y = np.zeros(steps + 1)
+    g_theta = np.zeros(steps + 1)
+    total = 0.0
+    e_x = e_y = e_theta = 0.0
+    for m in range(1, steps + 1):
+        z_x = gain * (desired[m, 0] - x[m])
+        z_y = gain * (desired[m, 1] - y[m])
+        e_theta = mu * _wrap(ref_theta[m] - theta[m])
+        turn_gain = mu  # d e_theta / d theta_m = -(mu + sum of weights)
+        for k in range(nbr_theta.shape[0]):
+            e_theta = e_theta + nbr_weight[k] * _wrap(nbr_theta[k, m] - theta[m])
+            turn_gain += nbr_weight[k]
+        c = cos_theta[m]
+        s = sin_theta[m]
+        e_x = c * z_x + s * z_y
+        e_y = -s * z_x + c * z_y
+        running = q[0] * (e_x * e_x) + q[1] * (e_y * e_y) + q[2] * (e_theta * e_theta)
+        v = plan[m - 1, 0]
+        w = plan[m - 1, 1]
+        running = running + r[0] * (v * v) + r[1] * (w * w)
+        total += running
+        a_x = 2.0 * q[0] * dt * e_x
+        a_y = 2.0 * q[1] * dt * e_y
+        a_theta = 2.0 * q[2] * dt * e_theta
+        if m == steps:
+            a_x += e_x
+            a_y += e_y
+            a_theta += e_theta
+        g_x[m] = -gain * (a_x * c - a_y * s)
+        g_y[m] = -gain * (a_x * s + a_y * c)
+        g_theta[m] = a_x * e_y - a_y * e_x - turn_gain * a_theta
+    cost = total * dt + 0.5 * (e_x * e_x + e_y * e_y + e_theta * e_theta)
+    _adjoint(plan, cos_theta, sin_theta, g_x, g_y, g_theta, dt, cost_grad)
+    for m in range(steps):
+        cost_grad[m, 0] += 2.0 * r[0] * plan[m, 0] * dt
+        cost_grad[m, 1] += 2.0 * r[1] * plan[m, 1] * dt
+    # e_jy(t_k + T) = -sin(theta_N) z_x + cos(theta_N) z_y at m = N: the same chain, one term.
+    g_x[:] = 0.0
+    g_y[:] = 0.0
+    g_theta[:] = 0.0
+    g_x[steps] = gain * sin_theta[steps]
+    g_y[steps] = -gain * cos_theta[steps]
+    g_theta[steps] = -e_x
+    _adjoint(plan, cos_theta, sin_theta, g_x, g_y, g_theta, dt, lat_grad)
+    return cost, e_y
+
+
+@njit(cache=True)
+def _adjoint(plan, cos_theta, sin_theta, g_x, g_y, g_theta, dt, grad):
+    """Chain partials in x_m, y_m, theta_m (m = 1..N, each (N + 1,)) into grad (N, 2) in u.
+
+    x_m = x_0 + sum_{n<m} v_n dt cos theta_n (y likewise), theta_m = theta_0 + sum_{n<m} w_n dt.
+    """
+    steps = plan.shape[0]
+    later_x = 0.0  # sum_{m > n} g_x[m]
+    later_y = 0.0
+    later_theta = 0.0  # sum_{m > n} of the total derivative in theta_m
+    for n in range(steps - 1, -1, -1):
+        # theta_{n+1} acts directly and through x_m, y_m for m > n + 1 (via v_{n+1}).
+        through = 0.0
+        if n + 1 < steps:
+            through = (
+                plan[n + 1, 0] * dt * (-sin_theta[n + 1] * later_x + cos_theta[n + 1] * later_y)
+            )
+        later_theta += g_theta[n + 1] + through
+        later_x += g_x[n + 1]
+        later_y += g_y[n + 1]
+        grad[n, 0] = dt * (cos_theta[n] * later_x + sin_theta[n] * later_y)
+        grad[n, 1] = dt * later_theta

@@ -1,0 +1,86 @@
+"""The convergence criterion of the core issue: e(t) <= 0.05 throughout every judged window."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from world.scenario import Scenario
+
+THRESHOLD = 0.05
+WINDOW_S = 5.0
+# Window edges are compared with sample times t_k = k dt, which carry round-off.
+_TIME_SLACK_S = 1e-9
+
+
+@dataclass(frozen=True)
+class Convergence:
+    """How e(t) did in the judged windows, W of them.
+
+    windows: (W, 2) [start_s, end_s]; window_mean, window_max: (W,) e(t) over each window's
+    samples (ends included); mean, max: the same over all judged samples pooled;
+    converged: every window's max <= threshold.
+    """
+
+    windows: np.ndarray
+    window_mean: np.ndarray
+    window_max: np.ndarray
+    mean: float
+    max: float
+    converged: bool
+
+
+def judged_windows(
+    switch_times_s: Sequence[float],
+    duration_s: float,
+    horizon_s: float,
+    window_s: float = WINDOW_S,
+) -> np.ndarray:
+    """The windows in which e(t) must be small: (W, 2) [start_s, end_s], in time order.
+
+    One window of window_s ends one horizon before each formation switch (the controller sees a
+    switch a horizon ahead, so e(t) may rise from then on); switches at t <= 0 or whose window
+    ends after the run are skipped. The last window_s of the run is always judged. Starts are
+    clipped at 0.
+    """
+    ends = [s - horizon_s for s in switch_times_s if s > 0 and 0 < s - horizon_s <= duration_s]
+    ends.append(duration_s)
+    return np.array([[max(0.0, end - window_s), end] for end in ends])
+
+
+def judge_error(
+    t_s: np.ndarray, error: np.ndarray, windows: np.ndarray, threshold: float = THRESHOLD
+) -> Convergence:
+    """Judge e(t): t_s, error (T,) samples; windows (W, 2) from judged_windows."""
+    inside = [
+        (t_s >= start - _TIME_SLACK_S) & (t_s <= end + _TIME_SLACK_S) for start, end in windows
+    ]
+    window_mean = np.array([error[mask].mean() for mask in inside])
+    window_max = np.array([error[mask].max() for mask in inside])
+    pooled = error[np.logical_or.reduce(inside)]
+    return Convergence(
+        windows=windows,
+        window_mean=window_mean,
+        window_max=window_max,
+        mean=float(pooled.mean()),
+        max=float(pooled.max()),
+        converged=bool(np.all(window_max <= threshold)),
+    )
+
+
+def scenario_windows(scenario: Scenario, window_s: float = WINDOW_S) -> np.ndarray:
+    """judged_windows of a scenario: its formation switches, run length and horizon T."""
+    return judged_windows(
+        [phase.start_s for phase in scenario.formation],
+        scenario.step_count * scenario.run.dt_s,
+        scenario.mpc.horizon_steps * scenario.run.dt_s,
+        window_s,
+    )
+
+
+def judge_run(scenario: Scenario, error: np.ndarray, threshold: float = THRESHOLD) -> Convergence:
+    """Judge a run's e(t) (K + 1,), sampled at t_k = k dt, by the scenario's windows."""
+    t_s = np.arange(len(error)) * scenario.run.dt_s
+    return judge_error(t_s, error, scenario_windows(scenario), threshold)
