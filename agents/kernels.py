@@ -16,11 +16,13 @@ import numpy as np
 from numba import njit
 
 _TWO_PI = 2.0 * math.pi
+_INV_TWO_PI = 1.0 / _TWO_PI
 
 
 @njit(cache=True, inline="always")
 def _wrap(angle: float) -> float:
-    return angle - _TWO_PI * math.ceil((angle - math.pi) / _TWO_PI)
+    """Wrap to (-pi, pi] (a multiply, not a divide: this runs 30 times per plan)."""
+    return angle - _TWO_PI * math.ceil((angle - math.pi) * _INV_TWO_PI)
 
 
 @njit(cache=True)
