@@ -18,9 +18,9 @@ from agents.problem import (
     StepProblem,
     neighbourhood,
     plan_costs,
+    repair_and_cost,
     terminal_lateral_error,
 )
-from agents.repair import repair_plans
 from world.scenario import CcpsoConfig
 
 
@@ -116,19 +116,10 @@ def run_generation(
     """
     nbh = neighbourhood(problem, nbr_plans)
     if config.repair:
-        repaired = repair_plans(
-            problem.state,
-            swarm.position,
-            nbh.desired[:, -1],
-            problem.dt_s,
-            problem.omega_max_radps,
-            at_target_m=config.at_target_m,
-        )
-        swarm.position = repaired.plans
-        ok = repaired.ok
+        ok, cost = repair_and_cost(problem, nbh, swarm.position, config.at_target_m)
     else:
         ok = np.zeros(swarm.position.shape[:2], dtype=bool)
-    cost = plan_costs(problem, nbh, swarm.position)
+        cost = plan_costs(problem, nbh, swarm.position)
     if config.reevaluate_bests and swarm.generation > 0:
         swarm.best_cost = plan_costs(problem, nbh, swarm.best_position)
         swarm.global_cost = plan_costs(problem, nbh, swarm.global_best[:, None])[:, 0]

@@ -43,20 +43,35 @@ def _rollout(state, plan, dt, x, y, theta, cos_theta, sin_theta):
 
 
 @njit(cache=True)
+def _rollout_tail(plan, dt, x, y, theta, cos_theta, sin_theta, first):
+    """Redo a rollout after plan[first, 1] changed: theta from first + 1 on, x, y from first + 2.
+
+    The same operations as _rollout, so the numbers are those of a rollout from scratch.
+    """
+    steps = plan.shape[0]
+    for m in range(first, steps):
+        theta[m + 1] = theta[m] + plan[m, 1] * dt
+        cos_theta[m + 1] = math.cos(theta[m + 1])
+        sin_theta[m + 1] = math.sin(theta[m + 1])
+        if m + 1 < steps:
+            x[m + 2] = x[m + 1] + plan[m + 1, 0] * dt * cos_theta[m + 1]
+            y[m + 2] = y[m + 1] + plan[m + 1, 0] * dt * sin_theta[m + 1]
+
+
+@njit(cache=True)
 def _scratch(steps):
     return np.empty((5, steps + 1))
 
 
 @njit(cache=True)
-def _repair_one(state, plan, target, dt, omega_max, at_target_m, work):
-    """Repair plan (N, 2) in place; returns (ok, stages). See repair_plans_numpy for the geometry.
+def _repair_one(plan, target, dt, omega_max, at_target_m, x, y, cos_theta, sin_theta):
+    """Repair plan (N, 2) in place, given its rollout; returns (ok, stages).
 
-    Angles are handled as unit vectors: the turn to a root is one atan2 of (cross, dot) with the
-    current heading, and the tail turns by products with cos/sin the rollout already has.
+    See repair_plans_numpy for the geometry. Angles are handled as unit vectors: the turn to a
+    root is one atan2 of (cross, dot) with the current heading, and the tail turns by products
+    with cos/sin the rollout already has. Only omega_{N - stages} .. omega_{N-1} change.
     """
     steps = plan.shape[0]
-    x, y, cos_theta, sin_theta = work[0], work[1], work[3], work[4]
-    _rollout(state, plan, dt, x, y, work[2], cos_theta, sin_theta)
     end_x = x[steps]
     end_y = y[steps]
     if math.hypot(target[0] - end_x, target[1] - end_y) <= at_target_m:
@@ -136,48 +151,150 @@ def repair_batch(states, plans, targets, dt, omega_max, at_target_m, ok, stages)
     """
     batch, particles, steps = plans.shape[0], plans.shape[1], plans.shape[2]
     work = _scratch(steps)
+    x, y, theta, cos_theta, sin_theta = work[0], work[1], work[2], work[3], work[4]
     for b in range(batch):
         for p in range(particles):
+            _rollout(states[b], plans[b, p], dt, x, y, theta, cos_theta, sin_theta)
             good, touched = _repair_one(
-                states[b], plans[b, p], targets[b], dt, omega_max, at_target_m, work
+                plans[b, p], targets[b], dt, omega_max, at_target_m, x, y, cos_theta, sin_theta
             )
             ok[b, p] = good
             stages[b, p] = touched
 
 
 @njit(cache=True)
+def _cost_one(
+    plan,
+    x,
+    y,
+    theta,
+    cos_theta,
+    sin_theta,
+    b,
+    desired,
+    nbr_theta,
+    nbr_weight,
+    ref_theta,
+    mu,
+    gain,
+    q,
+    r,
+    dt,
+):
+    """J_j (5) of one plan of batch row b, given its rollout; the sum over m runs left to right."""
+    steps = plan.shape[0]
+    width = nbr_theta.shape[1]
+    total = 0.0
+    e_x = e_y = e_theta = 0.0
+    for m in range(1, steps + 1):
+        z_x = gain[b] * (desired[b, m, 0] - x[m])
+        z_y = gain[b] * (desired[b, m, 1] - y[m])
+        e_theta = mu[b] * _wrap(ref_theta[b, m] - theta[m])
+        for k in range(width):
+            e_theta = e_theta + nbr_weight[b, k] * _wrap(nbr_theta[b, k, m] - theta[m])
+        c = cos_theta[m]
+        s = sin_theta[m]
+        e_x = c * z_x + s * z_y
+        e_y = -s * z_x + c * z_y
+        running = q[0] * (e_x * e_x) + q[1] * (e_y * e_y) + q[2] * (e_theta * e_theta)
+        v = plan[m - 1, 0]
+        w = plan[m - 1, 1]
+        running = running + r[0] * (v * v) + r[1] * (w * w)
+        total += running
+    return total * dt + 0.5 * (e_x * e_x + e_y * e_y + e_theta * e_theta)
+
+
+@njit(cache=True)
 def cost_batch(states, plans, desired, nbr_theta, nbr_weight, ref_theta, mu, gain, q, r, dt, out):
-    """J_j (5) of every plan, written to out (B, P); the sum over m runs left to right.
+    """J_j (5) of every plan, written to out (B, P).
 
     states (B, 3); plans (B, P, N, 2); desired (B, N + 1, 2) X_jd; nbr_theta (B, K, N + 1);
     nbr_weight (B, K); ref_theta (B, N + 1); mu, gain (B,) with gain = N_j + mu_j;
     q (3,), r (2,) diagonals of Q and R.
     """
     batch, particles, steps = plans.shape[0], plans.shape[1], plans.shape[2]
-    width = nbr_theta.shape[1]
     work = _scratch(steps)
     x, y, theta, cos_theta, sin_theta = work[0], work[1], work[2], work[3], work[4]
     for b in range(batch):
         for p in range(particles):
-            _rollout(states[b], plans[b, p], dt, x, y, theta, cos_theta, sin_theta)
-            total = 0.0
-            e_x = e_y = e_theta = 0.0
-            for m in range(1, steps + 1):
-                z_x = gain[b] * (desired[b, m, 0] - x[m])
-                z_y = gain[b] * (desired[b, m, 1] - y[m])
-                e_theta = mu[b] * _wrap(ref_theta[b, m] - theta[m])
-                for k in range(width):
-                    e_theta = e_theta + nbr_weight[b, k] * _wrap(nbr_theta[b, k, m] - theta[m])
-                c = cos_theta[m]
-                s = sin_theta[m]
-                e_x = c * z_x + s * z_y
-                e_y = -s * z_x + c * z_y
-                running = q[0] * (e_x * e_x) + q[1] * (e_y * e_y) + q[2] * (e_theta * e_theta)
-                v = plans[b, p, m - 1, 0]
-                w = plans[b, p, m - 1, 1]
-                running = running + r[0] * (v * v) + r[1] * (w * w)
-                total += running
-            out[b, p] = total * dt + 0.5 * (e_x * e_x + e_y * e_y + e_theta * e_theta)
+            plan = plans[b, p]
+            _rollout(states[b], plan, dt, x, y, theta, cos_theta, sin_theta)
+            out[b, p] = _cost_one(
+                plan,
+                x,
+                y,
+                theta,
+                cos_theta,
+                sin_theta,
+                b,
+                desired,
+                nbr_theta,
+                nbr_weight,
+                ref_theta,
+                mu,
+                gain,
+                q,
+                r,
+                dt,
+            )
+
+
+@njit(cache=True)
+def repair_and_cost_batch(
+    states,
+    plans,
+    desired,
+    nbr_theta,
+    nbr_weight,
+    ref_theta,
+    mu,
+    gain,
+    q,
+    r,
+    dt,
+    omega_max,
+    at_target_m,
+    ok,
+    stages,
+    out,
+):
+    """repair_batch then cost_batch in one pass (targets = desired[:, -1]), the same numbers.
+
+    The repaired plan's rollout is redone only from the first omega the repair changed.
+    """
+    batch, particles, steps = plans.shape[0], plans.shape[1], plans.shape[2]
+    work = _scratch(steps)
+    x, y, theta, cos_theta, sin_theta = work[0], work[1], work[2], work[3], work[4]
+    for b in range(batch):
+        target = desired[b, steps]
+        for p in range(particles):
+            plan = plans[b, p]
+            _rollout(states[b], plan, dt, x, y, theta, cos_theta, sin_theta)
+            good, touched = _repair_one(
+                plan, target, dt, omega_max, at_target_m, x, y, cos_theta, sin_theta
+            )
+            ok[b, p] = good
+            stages[b, p] = touched
+            if touched > 0:
+                _rollout_tail(plan, dt, x, y, theta, cos_theta, sin_theta, steps - touched)
+            out[b, p] = _cost_one(
+                plan,
+                x,
+                y,
+                theta,
+                cos_theta,
+                sin_theta,
+                b,
+                desired,
+                nbr_theta,
+                nbr_weight,
+                ref_theta,
+                mu,
+                gain,
+                q,
+                r,
+                dt,
+            )
 
 
 @njit(cache=True)

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agents.kernels import cost_batch, neighbourhood_batch
+from agents.kernels import cost_batch, neighbourhood_batch, repair_and_cost_batch
 from world.errors import desired_points, heading_error, rotate_into_robot
 from world.model import predict_euler
 from world.scenario import Scenario
@@ -151,6 +151,38 @@ def plan_costs(problem: StepProblem, nbh: Neighbourhood, plans: np.ndarray) -> n
         out,
     )
     return out
+
+
+def repair_and_cost(
+    problem: StepProblem, nbh: Neighbourhood, plans: np.ndarray, at_target_m: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Repair plans (B, P, N, 2) in place towards X_jd(t_k + T), then cost them (compiled).
+
+    Returns ok (B, P), whether each met the terminal constraint, and its cost J_j (B, P): the
+    numbers of agents.repair.repair_plans followed by plan_costs, in one pass.
+    """
+    ok = np.empty(plans.shape[:2], dtype=bool)
+    stages = np.empty(plans.shape[:2], dtype=np.int64)
+    cost = np.empty(plans.shape[:2])
+    repair_and_cost_batch(
+        problem.state,
+        plans,
+        nbh.desired,
+        nbh.nbr_theta,
+        problem.nbr_weight,
+        np.ascontiguousarray(problem.reference[..., 2]),
+        problem.mu,
+        nbh.gain,
+        problem.q,
+        problem.r,
+        problem.dt_s,
+        problem.omega_max_radps,
+        float(at_target_m),
+        ok,
+        stages,
+        cost,
+    )
+    return ok, cost
 
 
 def plan_costs_numpy(problem: StepProblem, nbh: Neighbourhood, plans: np.ndarray) -> np.ndarray:

@@ -16,8 +16,10 @@ from agents.problem import (
     neighbourhood_numpy,
     plan_costs,
     plan_costs_numpy,
+    repair_and_cost,
     step_problem,
 )
+from agents.repair import repair_plans
 from world.errors import error_norm, performance_index, robot_errors
 from world.record import RunRecord
 from world.scenario import Scenario, default_scenario, scenario_from_dict
@@ -98,3 +100,21 @@ def test_sparse_graph_with_padding_runs() -> None:
     data["robots"]["neighbors"] = [[1], [0, 2, 3], [1], [1]]
     record = run_inprocess(scenario_from_dict(data))
     assert np.all(np.isfinite(record.states))
+
+
+def test_fused_repair_and_cost_equals_repair_then_cost_bit_for_bit() -> None:
+    scenario = default_scenario()
+    rng = np.random.default_rng(9)
+    states = np.array(scenario.initial) + rng.normal(scale=0.3, size=(5, 3))
+    problem = step_problem(scenario, 30, states, tuple(range(5)))
+    uniform = np.stack([robot_rng(1, j).random((50, 10, 2)) for j in range(5)])
+    swarm = init_swarm(problem, uniform, None)
+    nbh = neighbourhood(problem, np.stack([swarm.position[:, 3], swarm.position[:, 4]], axis=1))
+    separate = repair_plans(
+        problem.state, swarm.position, nbh.desired[:, -1], 0.2, np.pi / 2, at_target_m=0.01
+    )
+    fused_plans = swarm.position.copy()
+    ok, cost = repair_and_cost(problem, nbh, fused_plans, 0.01)
+    np.testing.assert_array_equal(fused_plans, separate.plans)
+    np.testing.assert_array_equal(ok, separate.ok)
+    np.testing.assert_array_equal(cost, plan_costs(problem, nbh, separate.plans))
