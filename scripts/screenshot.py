@@ -1,0 +1,101 @@
+"""Regenerate viz/screenshot.png: the paper's run, as the Rerun viewer shows it at its end.
+
+    python -m scripts.screenshot                   # run the paper scenario in-process (~1 min)
+    python -m scripts.screenshot --record run.npz  # or replay a record you already have
+
+Needs the `rerun` command on PATH (activate the virtual environment) and the headless
+screenshot tool (default: ../shared/tools/screenshot-rrd beside the repository, or $SCREENSHOT_RRD).
+The recording is compacted (`rerun rrd optimize`) first, so the headless viewer has it loaded
+before it takes the picture; of three pictures the one with the most drawn on it is kept.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from scripts.cli import fail
+from world.scenario import default_scenario, with_overrides
+
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_OUT = ROOT / "viz" / "screenshot.png"
+DEFAULT_TOOL = ROOT.parent / "shared" / "tools" / "screenshot-rrd"
+SIZE = "1600x1000"
+TRIES = 3
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m scripts.screenshot", description=__doc__)
+    parser.add_argument("--record", type=Path, help="replay this record instead of running")
+    parser.add_argument("--duration", type=float, help="override run.duration_s (seconds)")
+    parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help="PNG (default: %(default)s)")
+    parser.add_argument("--keep-rrd", type=Path, help="also keep the recording here")
+    parser.add_argument("--size", default=SIZE, help="viewer window (default: %(default)s)")
+    return parser
+
+
+def drawn_fraction(png: Path) -> float:
+    """Share of pixels brighter than the viewer's dark background: more means more loaded."""
+    from PIL import Image  # matplotlib's dependency; only this script needs it
+
+    with Image.open(png) as image:
+        grey = np.asarray(image.convert("L"), dtype=float)
+    return float((grey > 60).mean())
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    tool = Path(os.environ.get("SCREENSHOT_RRD", DEFAULT_TOOL))
+    if not tool.exists():
+        fail(f"no screenshot tool at {tool} (set SCREENSHOT_RRD)")
+    rerun = shutil.which("rerun")
+    if rerun is None:
+        fail("no `rerun` on PATH: activate the virtual environment")
+    env = dict(os.environ, RUST_LOG="error")  # no log toasts over the views
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), env.get("PYTHONPATH", "")) if p)
+    with tempfile.TemporaryDirectory(prefix="ccmpc-shot-") as tmp:
+        record = args.record
+        if record is None:
+            from agents.inprocess import run_inprocess
+
+            record = Path(tmp) / "run.npz"
+            scenario = with_overrides(default_scenario(), duration_s=args.duration)
+            print(f"running the paper scenario ({scenario.step_count} steps) ...", file=sys.stderr)
+            run_inprocess(scenario).save(record)
+        raw, compact = Path(tmp) / "raw.rrd", Path(tmp) / "compact.rrd"
+        viz = [sys.executable, "-m", "viz", "--record", str(record), "--save", str(raw)]
+        subprocess.run(viz, check=True, env=env, cwd=ROOT)
+        with compact.open("wb") as out:
+            subprocess.run(
+                [rerun, "rrd", "optimize", str(raw)],
+                check=True,
+                stdout=out,
+                stderr=subprocess.DEVNULL,
+            )
+        if args.keep_rrd is not None:
+            shutil.copyfile(compact, args.keep_rrd)
+        best: tuple[float, Path] | None = None
+        for i in range(TRIES):
+            shot = Path(tmp) / f"shot{i}.png"
+            done = subprocess.run([str(tool), str(compact), str(shot), args.size], env=env)
+            if done.returncode == 0 and shot.exists():
+                score = drawn_fraction(shot)
+                if best is None or score > best[0]:
+                    best = (score, shot)
+        if best is None:
+            print("error: the viewer took no screenshot", file=sys.stderr)
+            return 1
+        shutil.copyfile(best[1], args.out)
+    print(args.out)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

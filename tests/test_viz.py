@@ -1,0 +1,548 @@
+"""Rerun logging: the geometry against (2) and (14) written out, recordings read back with the SDK.
+
+Every recording test opens the .rrd it produced, checks it with `rerun rrd verify`, and reads
+its chunks with the SDK's reader (rerun.chunk.RrdReader): which entities exist, which steps and
+simulation times they hold, and that the values are the record's.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import socket
+import subprocess
+import sys
+import textwrap
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rerun_cli
+
+from agents.inprocess import run_inprocess
+from viz import recording as rec
+from viz.live import LoggerProcess
+from viz.options import VizOptions, VizOptionsError, logger_argv
+from viz.pipe import write_frame
+from viz.scene import step_scene
+from world.model import wrap_angle
+from world.record import RunRecord
+from world.scenario import Scenario, default_scenario, scenario_from_dict
+from world.telemetry import telemetry_from_record
+from world.wire import encode_scenario, encode_telemetry
+
+ROOT = Path(__file__).resolve().parents[1]
+# The binary itself: the `rerun` script beside the interpreter runs it as a child, which a kill
+# of the script would orphan.
+RERUN = Path(rerun_cli.__file__).with_name("rerun")
+ENV = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
+
+# Logged at every step k = 0..K-1; the world view's pose entities also at t_K.
+PER_STEP = [
+    rec.ROBOT_DESIRED,
+    rec.ROBOT_TO_DESIRED,
+    rec.ROBOT_PLAN,
+    rec.GRAPH_EDGES,
+    rec.LEADER_LINKS,
+    rec.ERROR_FORMATION,
+    rec.ERROR_ROBOT,
+    rec.RESIDUAL_BEFORE,
+    rec.RESIDUAL_AFTER,
+    rec.GENERATIONS,
+    rec.DEADLINE_MISSES,
+    rec.INPUTS_MISSING,
+    rec.BEST_COST,
+    rec.CONVERGENCE_CURVES,
+]
+WITH_FINAL = [
+    rec.ROBOT_POSE,
+    rec.ROBOT_HEADING,
+    rec.REFERENCE_POINT,
+    rec.REFERENCE_HEADING,
+    rec.FORMATION_CENTRE,
+    rec.FORMATION_FRAME,
+]
+STATIC = [rec.REFERENCE_PATH, rec.ABOUT, rec.WORLD, rec.CONVERGENCE_AXES, rec.FORMATION_SCREEN]
+
+
+def tiny_scenario(robots: int = 3, duration_s: float = 2.0) -> Scenario:
+    data = default_scenario(robots).to_dict()
+    data["run"]["duration_s"] = duration_s
+    data["ccpso"].update({"particles": 12, "generations": 15})
+    return scenario_from_dict(data)
+
+
+@pytest.fixture(scope="module")
+def tiny_record() -> RunRecord:
+    return run_inprocess(tiny_scenario())
+
+
+# ---------------------------------------------------------------------------------------------
+# Reading recordings back
+
+
+@dataclass
+class Entity:
+    static: bool = False
+    steps: list[int] = field(default_factory=list)
+    times_s: list[float] = field(default_factory=list)
+    timelines: set[str] = field(default_factory=set)
+    columns: dict[str, list[object]] = field(default_factory=dict)
+
+
+def read_rrd(path: Path) -> dict[str, Entity]:
+    """Every entity of the recording: static or not, its steps and times, its column values."""
+    from rerun.chunk import RrdReader
+
+    out: dict[str, Entity] = {}
+    for chunk in RrdReader(path).store().stream().to_chunks():
+        entity = out.setdefault(chunk.entity_path, Entity())
+        entity.static |= chunk.is_static
+        entity.timelines |= set(chunk.timeline_names)
+        batch = chunk.to_record_batch()
+        order = np.argsort(batch.column("step").to_pylist()) if "step" in batch.schema.names else []
+        for name in batch.schema.names:
+            values = batch.column(name).to_pylist()
+            if len(order):
+                values = [values[i] for i in order]
+            entity.columns.setdefault(name, []).extend(values)
+        if "step" in batch.schema.names:
+            entity.steps = entity.columns["step"]
+            entity.times_s = [t.total_seconds() for t in entity.columns["sim_time"]]
+    return out
+
+
+def verify(path: Path) -> None:
+    done = subprocess.run([str(RERUN), "rrd", "verify", str(path)], capture_output=True, text=True)
+    assert done.returncode == 0, done.stdout + done.stderr
+
+
+def check_complete(path: Path, scenario: Scenario) -> dict[str, Entity]:
+    """A valid recording with every entity at every step, on simulation time only."""
+    verify(path)
+    entities = read_rrd(path)
+    steps, dt = scenario.step_count, scenario.run.dt_s
+    for name in STATIC:
+        assert entities[f"/{name}"].static, name
+    for names, last in ((PER_STEP, steps - 1), (WITH_FINAL, steps)):
+        for name in names:
+            entity = entities[f"/{name}"]
+            assert entity.steps == list(range(last + 1)), name
+            np.testing.assert_allclose(entity.times_s, np.arange(last + 1) * dt, atol=1e-9)
+            assert entity.timelines == {rec.TIMELINE_S, rec.TIMELINE_STEP}, name  # no log_time
+    assert entities[f"/{rec.ROBOT_TRAIL}"].steps == list(range(1, steps + 1))  # segment k-1 -> k
+    return entities
+
+
+def scalars(entity: Entity) -> np.ndarray:
+    return np.array(entity.columns["Scalars:scalars"], dtype=float)
+
+
+# ---------------------------------------------------------------------------------------------
+# Geometry
+
+
+def test_desired_points_satisfy_the_identity_of_equation_2() -> None:
+    """z_je written out from (2): its position part is (N_j + mu_j)(X_jd - X_j), and e_j is it
+    rotated into the robot frame; X_jd from (14) written out as a loop."""
+    scenario = tiny_scenario(robots=4)
+    rng = np.random.default_rng(7)
+    record = run_inprocess(tiny_scenario(robots=4, duration_s=0.4))
+    telemetry = telemetry_from_record(record, 1)
+    states = rng.normal(size=(4, 3)) * [2.0, 2.0, 3.0]
+    telemetry = type(telemetry)(**{**telemetry.__dict__, "states": states})
+    scene = step_scene(scenario, telemetry)
+    ref = scenario.reference.sample(np.array([telemetry.t_s]))[0]
+    offsets = scenario.offsets_at(np.array([telemetry.t_s]))[0]
+    mu = scenario.mu
+    for j, nbrs in enumerate(scenario.neighbors):
+        z = mu[j] * (ref[:2] - states[j, :2] + offsets[j])
+        xd = mu[j] * ref[:2]
+        for i in nbrs:
+            z = z + (offsets[j] - offsets[i]) - (states[j, :2] - states[i, :2])
+            xd = xd + states[i, :2] - offsets[i]
+        xd = xd / (len(nbrs) + mu[j]) + offsets[j]
+        np.testing.assert_allclose(scene.desired_xy_m[j], xd, atol=1e-12)
+        np.testing.assert_allclose(z, (len(nbrs) + mu[j]) * (xd - states[j, :2]), atol=1e-12)
+        c, s = np.cos(states[j, 2]), np.sin(states[j, 2])
+        np.testing.assert_allclose(
+            scene.error_robot[j, :2], [c * z[0] + s * z[1], -s * z[0] + c * z[1]]
+        )
+        theta = mu[j] * wrap_angle(ref[2] - states[j, 2]) + sum(
+            wrap_angle(states[i, 2] - states[j, 2]) for i in nbrs
+        )
+        np.testing.assert_allclose(scene.error_robot[j, 2], theta, atol=1e-12)
+    q = np.asarray(scenario.mpc.q)
+    assert scene.error == pytest.approx(np.sqrt(np.mean(scene.error_robot**2 @ q)))
+
+
+def test_scene_errors_are_the_records(tiny_record: RunRecord) -> None:
+    scenario = tiny_record.resolved_scenario()
+    for k in range(len(tiny_record.inputs)):
+        scene = step_scene(scenario, telemetry_from_record(tiny_record, k))
+        assert scene.error == tiny_record.error[k]
+        np.testing.assert_array_equal(scene.error_robot, tiny_record.error_robot[k])
+
+
+# ---------------------------------------------------------------------------------------------
+# Options and the command line
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"save": Path("run.txt")}, "--save: must name an .rrd file, got 'run.txt'"),
+        ({"save": Path("/no/such/dir/a.rrd")}, "--save: folder '/no/such/dir' does not exist"),
+        ({"connect_viewer": "http://host:9876"}, "--connect-viewer: must be rerun+http://"),
+        ({"grpc_port": 0}, "--grpc-port: must be in 1..65535, got 0"),
+        ({"web_port": 70000}, "--web-port: must be in 1..65535, got 70000"),
+        ({"viewer": True, "serve_web": True}, "--viewer and --serve-web: both would use"),
+    ],
+)
+def test_bad_options_name_the_option(kwargs: dict[str, object], message: str) -> None:
+    with pytest.raises(VizOptionsError) as info:
+        VizOptions(**kwargs)  # type: ignore[arg-type]
+    assert str(info.value).startswith(message)
+
+
+def test_logger_argv_parses_back_to_the_same_options(tmp_path: Path) -> None:
+    from viz.__main__ import build_parser
+    from viz.options import viz_options_from_args
+
+    options = VizOptions(
+        save=tmp_path / "a.rrd",
+        connect_viewer="rerun+http://10.0.0.2:9876/proxy",
+        serve_web=True,
+        grpc_port=9000,
+        web_port=9001,
+    )
+    argv = logger_argv(options, run_id="r1", prefix="p/v1", network=("--peer", "tcp/h:1"))
+    assert argv[:3] == [sys.executable, "-m", "viz"]
+    args = build_parser().parse_args(argv[3:])
+    assert viz_options_from_args(args) == options
+    assert (args.run_id, args.prefix, args.peer) == ("r1", "p/v1", ["tcp/h:1"])
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        ([], "give one source"),
+        (["--stdin", "--record", "x.npz"], "give one source"),
+        (["--stdin"], "no sink"),
+        (["--stdin", "--save", "x.txt"], "--save: must name an .rrd file"),
+    ],
+)
+def test_cli_refuses_bad_input_with_one_line(argv: list[str], message: str) -> None:
+    done = subprocess.run(
+        [sys.executable, "-m", "viz", *argv], capture_output=True, text=True, env=ENV, cwd=ROOT
+    )
+    assert done.returncode == 2
+    assert done.stderr.startswith("viz: error: ") and message in done.stderr
+    assert done.stderr.count("\n") == 1
+
+
+def test_viz_imports_no_agents_and_its_options_no_rerun() -> None:
+    code = (
+        "import sys, viz.options; a = 'rerun' in sys.modules; "
+        "import viz.live, viz.__main__, viz.sinks, viz.zenoh_source; "
+        "print(a, sorted(m for m in sys.modules if m.split('.')[0] == 'agents'))"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=ENV, cwd=ROOT, check=True
+    )
+    assert done.stdout.strip() == "False []"
+
+
+def test_viewer_text_is_ascii() -> None:
+    """The viewer's font lacks most mathematical glyphs and aborts on one (seen: U+1D40)."""
+    for path in sorted((ROOT / "viz").glob("*.py")):
+        text = path.read_text()
+        bad = sorted({c for c in text if ord(c) > 127})
+        assert not bad, f"{path.name}: {bad}"
+
+
+# ---------------------------------------------------------------------------------------------
+# Recordings
+
+
+def test_inprocess_run_records_every_entity_at_every_step(tmp_path: Path) -> None:
+    scenario = tiny_scenario()
+    out = tmp_path / "run.rrd"
+    with LoggerProcess(scenario, VizOptions(save=out)) as viz:
+        record = run_inprocess(scenario, on_step=viz.on_step)
+    assert viz.process.returncode == 0 and viz.dropped == 0
+    entities = check_complete(out, scenario)
+    np.testing.assert_array_equal(
+        scalars(entities[f"/{rec.ERROR_FORMATION}"])[:, 0], record.error[:-1]
+    )
+    poses = np.array(entities[f"/{rec.ROBOT_POSE}"].columns["Points2D:positions"])
+    np.testing.assert_allclose(poses, record.states[:, :, :2], atol=1e-6)  # float32 on disk
+
+
+def test_replay_logs_the_record(tmp_path: Path, tiny_record: RunRecord) -> None:
+    npz, out = tmp_path / "run.npz", tmp_path / "replay.rrd"
+    tiny_record.save(npz)
+    done = subprocess.run(
+        [sys.executable, "-m", "viz", "--record", str(npz), "--save", str(out)],
+        env=ENV,
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+    )
+    assert done.returncode == 0, done.stderr
+    entities = check_complete(out, tiny_record.resolved_scenario())
+    q = np.asarray(tiny_record.resolved_scenario().mpc.q)
+    np.testing.assert_array_equal(
+        scalars(entities[f"/{rec.ERROR_FORMATION}"])[:, 0], tiny_record.error[:-1]
+    )
+    np.testing.assert_allclose(
+        scalars(entities[f"/{rec.ERROR_ROBOT}"]),
+        np.sqrt(np.sum(tiny_record.error_robot[:-1] ** 2 * q, axis=-1)),
+        rtol=1e-12,
+    )
+    np.testing.assert_array_equal(
+        scalars(entities[f"/{rec.RESIDUAL_BEFORE}"]), tiny_record.opening_residual
+    )
+    np.testing.assert_array_equal(
+        scalars(entities[f"/{rec.RESIDUAL_AFTER}"]), tiny_record.terminal_residual
+    )
+    np.testing.assert_array_equal(scalars(entities[f"/{rec.GENERATIONS}"]), tiny_record.generations)
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+@contextlib.contextmanager
+def fake_viewer() -> Iterator[tuple[subprocess.Popen[bytes], str]]:
+    """A Rerun gRPC server without a window (what a viewer listens with), on a free port."""
+    if not RERUN.exists():
+        pytest.skip("no rerun command beside the interpreter")
+    port = free_port()
+    proc = subprocess.Popen(
+        [str(RERUN), "--serve-grpc", "--port", str(port)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
+    try:
+        deadline = time.monotonic() + 20
+        while True:
+            with socket.socket() as sock:
+                if sock.connect_ex(("127.0.0.1", port)) == 0:
+                    break
+            assert time.monotonic() < deadline, "the fake viewer did not come up"
+            time.sleep(0.05)
+        yield proc, f"rerun+http://127.0.0.1:{port}/proxy"
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+
+
+def test_killing_the_viewer_mid_run_changes_nothing(tmp_path: Path) -> None:
+    """The record is bit-identical to a run without Rerun; the file gets every step; the loop's
+    wall time is not held up (a blocking sink costs seconds: a spawn that cannot open a window
+    about 11 s, a dead gRPC connection 5 s at close)."""
+    scenario = tiny_scenario(duration_s=4.0)
+    plain = run_inprocess(scenario)
+    start = time.perf_counter()
+    plain = run_inprocess(scenario)
+    plain_s = time.perf_counter() - start
+    out = tmp_path / "run.rrd"
+    with fake_viewer() as (viewer, url):
+        options = VizOptions(save=out, connect_viewer=url)
+        with LoggerProcess(scenario, options) as viz:
+
+            def on_step(k: int, states: np.ndarray, result: object) -> None:
+                viz.on_step(k, states, result)  # type: ignore[arg-type]
+                if k == 3:
+                    os.killpg(viewer.pid, signal.SIGKILL)
+
+            start = time.perf_counter()
+            record = run_inprocess(scenario, on_step=on_step)
+            viz_s = time.perf_counter() - start
+    for f in fields(RunRecord):
+        if f.name != "compute_s":  # wall time, the one field that is not deterministic
+            np.testing.assert_array_equal(getattr(record, f.name), getattr(plain, f.name), f.name)
+    assert viz.dropped == 0
+    check_complete(out, scenario)
+    assert viz_s < 2 * plain_s + 0.5, (viz_s, plain_s)
+
+
+def test_a_viewer_that_never_answers_does_not_hold_up_the_run(tmp_path: Path) -> None:
+    scenario = tiny_scenario()
+    out = tmp_path / "run.rrd"
+    url = f"rerun+http://127.0.0.1:{free_port()}/proxy"  # nobody listens there
+    start = time.perf_counter()
+    viz = LoggerProcess(scenario, VizOptions(save=out, connect_viewer=url))
+    run_inprocess(scenario, on_step=viz.on_step)
+    run_s = time.perf_counter() - start
+    assert viz.close(timeout_s=30.0) == 1  # the file is fine; the viewer sink is reported
+    assert run_s < 2.0
+    check_complete(out, scenario)
+
+
+DRIVER = textwrap.dedent(
+    """
+    import sys, time
+    from pathlib import Path
+    from agents.inprocess import run_inprocess
+    from tests.test_viz import tiny_scenario
+    from viz.live import LoggerProcess
+    from viz.options import VizOptions
+
+    scenario = tiny_scenario(duration_s=20.0)
+    with LoggerProcess(scenario, VizOptions(save=Path(sys.argv[1]))) as viz:
+        def on_step(k, states, result):
+            viz.on_step(k, states, result)
+            print(k, flush=True)
+            time.sleep(0.03)
+        try:
+            run_inprocess(scenario, on_step=on_step)
+        except KeyboardInterrupt:
+            print("interrupted", flush=True)
+    sys.exit(130)
+    """
+)
+
+
+def test_ctrl_c_leaves_a_complete_valid_recording(tmp_path: Path) -> None:
+    """SIGINT to the whole process group (what Ctrl-C does) during an in-process run."""
+    out = tmp_path / "run.rrd"
+    proc = subprocess.Popen(
+        [sys.executable, "-c", DRIVER, str(out)],
+        env=ENV,
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
+    assert proc.stdout is not None
+    for line in proc.stdout:
+        if line.strip() == "5":
+            break
+    os.killpg(proc.pid, signal.SIGINT)
+    rest = proc.stdout.read().split()
+    assert proc.wait(timeout=30) == 130
+    assert rest[-1] == "interrupted"
+    printed = max([5, *(int(w) for w in rest if w.isdigit())])
+    verify(out)
+    steps = read_rrd(out)[f"/{rec.ERROR_FORMATION}"].steps
+    # Every step handed over before the signal is there (the last one may not be printed yet).
+    assert steps == list(range(len(steps))) and printed <= steps[-1] <= printed + 1
+
+
+def test_sigterm_to_the_logger_closes_the_recording(tmp_path: Path, tiny_record: RunRecord) -> None:
+    scenario = tiny_record.resolved_scenario()
+    out = tmp_path / "run.rrd"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "viz", "--stdin", "--run-id", "t", "--save", str(out)],
+        env=ENV,
+        cwd=ROOT,
+        stdin=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
+    assert proc.stdin is not None and proc.stderr is not None
+    write_frame(proc.stdin, encode_scenario(scenario, "t"))
+    for k in range(4):
+        write_frame(proc.stdin, encode_telemetry(telemetry_from_record(tiny_record, k)))
+    proc.stdin.flush()
+    time.sleep(2.0)  # the child reads what is in the pipe; a signal then ends it at once
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=30) == 130
+    verify(out)
+    assert read_rrd(out)[f"/{rec.ERROR_FORMATION}"].steps == [0, 1, 2, 3]
+
+
+# ---------------------------------------------------------------------------------------------
+# A distributed run
+
+
+def test_distributed_run_is_recorded_and_a_killed_viewer_changes_nothing(tmp_path: Path) -> None:
+    """World, three agents and the logger (file + viewer) on loopback; the viewer is SIGKILLed
+    at step 2. The record equals the in-process run's, the file holds every step."""
+    import zenoh
+
+    from viz.zenoh_source import viz_token_key
+    from world.runtime import session_config
+    from world.wire import KeySpace, decode_telemetry
+
+    scenario = tiny_scenario()
+    scenario_file = tmp_path / "scenario.json"
+    scenario_file.write_text(scenario.to_json())
+    expected = run_inprocess(scenario)
+    keys = KeySpace("viz-test")
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    out, npz = tmp_path / "run.rrd", tmp_path / "run.npz"
+    common = ["--run-id", keys.run_id]
+    procs: list[subprocess.Popen[bytes]] = []
+
+    def start(argv: list[str]) -> subprocess.Popen[bytes]:
+        procs.append(subprocess.Popen(argv, env=ENV, cwd=ROOT))
+        return procs[-1]
+
+    steps: list[int] = []
+    with (
+        fake_viewer() as (viewer, url),
+        zenoh.open(session_config(mode="peer", connect=[endpoint])) as session,
+    ):
+        logger_token = session.liveliness().declare_subscriber(viz_token_key(keys), history=True)
+
+        def on_telemetry(sample: zenoh.Sample) -> None:
+            steps.append(decode_telemetry(sample.payload).k)
+            if steps[-1] == 2:
+                os.killpg(viewer.pid, signal.SIGKILL)
+
+        watch = session.declare_subscriber(keys.telemetry(), on_telemetry)
+        try:
+            world = start(
+                [
+                    *(sys.executable, "-m", "world", *common, "--scenario", str(scenario_file)),
+                    *("--out", str(npz), "--listen", endpoint),
+                ]
+            )
+            options = VizOptions(save=out, connect_viewer=url)
+            logger = start(
+                logger_argv(
+                    options,
+                    run_id=keys.run_id,
+                    network=("--peer", endpoint),
+                    scenario_file=scenario_file,
+                )
+            )
+            # What a launcher does: the agents start once the logger listens, so no step is lost.
+            assert logger_token.recv() is not None
+            agents = [
+                start(
+                    [sys.executable, "-m", "agents", *common, "--robot", str(j), "--peer", endpoint]
+                )
+                for j in range(scenario.robot_count)
+            ]
+            assert world.wait(timeout=60) == 0
+            assert all(a.wait(timeout=30) == 0 for a in agents)
+            assert logger.wait(timeout=30) == 0
+        finally:
+            watch.undeclare()
+            logger_token.undeclare()
+            for proc in procs:
+                if proc.poll() is None:
+                    proc.kill()
+                    proc.wait()
+    assert viewer.poll() is not None and 2 in steps
+    record = RunRecord.load(npz)
+    for f in fields(RunRecord):
+        if f.name not in ("compute_s", "dropped_messages"):
+            np.testing.assert_array_equal(
+                getattr(record, f.name), getattr(expected, f.name), f.name
+            )
+    entities = check_complete(out, scenario)
+    np.testing.assert_array_equal(
+        scalars(entities[f"/{rec.ERROR_FORMATION}"])[:, 0], record.error[:-1]
+    )

@@ -1,0 +1,85 @@
+"""`python -m viz`: log a run to Rerun from its telemetry (Zenoh or a pipe) or from its record.
+
+Sources (one): `--record RUN.npz` replays a finished run; `--stdin` reads the frames an
+in-process run writes (viz/live.py); otherwise `--run-id ID` subscribes to the world's telemetry
+on Zenoh (network options as for the agents). Sinks: --save, --viewer, --connect-viewer,
+--serve-web. SIGINT or SIGTERM ends the logging cleanly: every sink is flushed and closed, so
+the .rrd file is complete and valid. Exit codes: 0 done, 130 stopped by a signal (the recording
+is valid up to there), 1 a sink or the source failed, 2 bad options.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+from viz.options import VizOptionsError, add_viz_arguments, viz_options_from_args
+from viz.runner import Stop, fail, from_pipe, replay
+from world.wire import DEFAULT_PREFIX
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m viz",
+        description="Log a formation run to Rerun: live from the world's telemetry on Zenoh, "
+        "from an in-process run's pipe, or from a finished run record.",
+    )
+    source = parser.add_argument_group("source (one of)")
+    source.add_argument("--record", type=Path, help="replay a finished run record (.npz)")
+    source.add_argument(
+        "--stdin", action="store_true", help="read frames from an in-process run (viz/live.py)"
+    )
+    source.add_argument("--run-id", help="Zenoh: the run's id (its key space)")
+    source.add_argument(
+        "--scenario", type=Path, help="Zenoh: the run's scenario (default: ask the world)"
+    )
+    source.add_argument(
+        "--startup-timeout",
+        type=float,
+        default=60.0,
+        help="Zenoh: seconds to wait for the world (default: %(default)s)",
+    )
+    parser.add_argument(
+        "--recording-id", help="Rerun recording id (default: the run id, or the record's name)"
+    )
+    add_viz_arguments(parser, default_save=None)
+    group = parser.add_argument_group("network (Zenoh; multicast scouting is always off)")
+    group.add_argument("--listen", metavar="ENDPOINT", help="peer mode: listen here")
+    group.add_argument(
+        "--peer", metavar="ENDPOINT", action="append", help="peer mode: connect to this peer"
+    )
+    group.add_argument(
+        "--connect", metavar="ENDPOINT", help="client mode: join the Zenoh router at ENDPOINT"
+    )
+    group.add_argument("--prefix", default=DEFAULT_PREFIX, help="key prefix (default: %(default)s)")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(stream=sys.stderr, level=logging.WARNING, format="viz: %(message)s")
+    sources = [args.record is not None, args.stdin, args.run_id is not None and not args.stdin]
+    if sum(sources) != 1:
+        fail("give one source: --record RUN.npz, --stdin, or --run-id ID (Zenoh)")
+    try:
+        options = viz_options_from_args(args)
+    except VizOptionsError as exc:
+        fail(str(exc))
+    if not options.enabled:
+        fail("no sink: give --save FILE.rrd, --viewer, --connect-viewer URL or --serve-web")
+    stop = Stop().install(sigint=not args.stdin)
+    if args.record is not None:
+        code = replay(args, options, stop)
+    elif args.stdin:
+        code = from_pipe(args, options, stop)
+    else:
+        from viz.zenoh_source import from_zenoh  # Zenoh only where it is used
+
+        code = from_zenoh(args, options, stop)
+    return code
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

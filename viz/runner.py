@@ -1,0 +1,199 @@
+"""The logger process's body: its stop signal, its sinks, and the record and pipe sources."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import queue
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any, NoReturn
+
+from viz.options import VizOptions
+from viz.pipe import FrameError, read_frame
+from viz.scene import TelemetryError, check_telemetry
+from world.scenario import Scenario, ScenarioError, load_scenario, scenario_from_json
+from world.telemetry import StepTelemetry
+
+EXIT_OK = 0
+EXIT_FAILED = 1
+EXIT_BAD_INPUT = 2
+EXIT_STOPPED = 130
+# After the world's token goes, telemetry still in flight is waited for this long.
+DRAIN_S = 0.5
+
+log = logging.getLogger("viz")
+
+
+def fail(message: str) -> NoReturn:
+    print(f"viz: error: {message}", file=sys.stderr)
+    raise SystemExit(EXIT_BAD_INPUT)
+
+
+class StoppedError(Exception):
+    """SIGINT or SIGTERM arrived."""
+
+
+class Stop:
+    """Set by SIGTERM, and by SIGINT unless a parent owns this process's lifetime (--stdin)."""
+
+    def __init__(self) -> None:
+        self.signal: int | None = None
+
+    def install(self, *, sigint: bool) -> Stop:
+        signal.signal(signal.SIGTERM, self._handle)
+        signal.signal(signal.SIGINT, self._handle if sigint else signal.SIG_IGN)
+        return self
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        if self.signal is None:
+            self.signal = signum
+
+    def __bool__(self) -> bool:
+        return self.signal is not None
+
+    def check(self) -> None:
+        if self.signal is not None:
+            raise StoppedError(signal.Signals(self.signal).name)
+
+
+# ---------------------------------------------------------------------------------------------
+# Running the sinks
+
+
+class Session:
+    """The pipeline of one run, and how the run ended."""
+
+    def __init__(self, scenario: Scenario, options: VizOptions, recording_id: str) -> None:
+        from viz.sinks import Pipeline, sinks_for  # the Rerun SDK only once the options are good
+
+        self.options = options
+        self.pipeline = Pipeline(scenario, sinks_for(options, scenario), recording_id)
+        self.scenario = scenario
+        self.bad = 0
+
+    def submit(self, telemetry: StepTelemetry) -> None:
+        try:
+            check_telemetry(self.scenario, telemetry)
+        except TelemetryError as exc:
+            self.bad += 1
+            if self.bad == 1:
+                log.warning("dropped telemetry that does not fit the scenario: %s", exc)
+            return
+        self.pipeline.submit(telemetry)
+
+    def finish(self, stop: Stop, code: int) -> int:
+        if self.options.serve_web and not stop:
+            print(
+                "viz: the run is over; still serving the web viewer until Ctrl-C", file=sys.stderr
+            )
+            stop.install(sigint=True)
+            while not stop:
+                time.sleep(0.1)
+        done = self.pipeline.close()
+        for name, stats in self.pipeline.stats().items():
+            line = f"viz: {name}: {stats.logged} steps logged, {stats.dropped} dropped"
+            print(line + (f", failed: {stats.error}" if stats.error else ""), file=sys.stderr)
+        failed = any(s.error for s in self.pipeline.stats().values())
+        if code == EXIT_OK and (failed or not done):
+            code = EXIT_FAILED
+        if not done:
+            # A viewer stream stuck in the SDK would hang the interpreter's exit: the files are
+            # closed, so leave without it.
+            sys.stderr.flush()
+            os._exit(code)
+        return code
+
+
+def replay(args: argparse.Namespace, options: VizOptions, stop: Stop) -> int:
+    from world.record import RunRecord
+    from world.telemetry import telemetry_from_record
+
+    try:
+        record = RunRecord.load(args.record)
+        scenario = record.resolved_scenario()
+    except (OSError, KeyError, ValueError) as exc:
+        fail(f"--record: cannot read {str(args.record)!r}: {exc}")
+    session = Session(scenario, options, args.recording_id or args.run_id or args.record.stem)
+    for k in range(len(record.inputs)):
+        if stop:
+            break
+        telemetry = telemetry_from_record(record, k)
+        # A replay waits for a slow file rather than drop steps.
+        while not session.pipeline.wait_room(timeout_s=0.1) and not stop:
+            pass
+        session.submit(telemetry)
+    return session.finish(stop, EXIT_STOPPED if stop else EXIT_OK)
+
+
+def from_pipe(args: argparse.Namespace, options: VizOptions, stop: Stop) -> int:
+    from world.wire import Limits, WireError, decode_scenario, decode_telemetry
+
+    run_id = args.run_id or "inprocess"
+    frames: queue.SimpleQueue[bytes | Exception | None] = queue.SimpleQueue()
+
+    # Unbuffered: a daemon thread blocked in a buffered read would abort the interpreter's exit
+    # ("could not acquire lock for <stdin>") when a signal ends this process mid-stream.
+    stdin = open(sys.stdin.fileno(), "rb", buffering=0, closefd=False)  # noqa: SIM115
+
+    def read() -> None:
+        try:
+            while (frame := read_frame(stdin)) is not None:
+                frames.put(frame)
+            frames.put(None)
+        except (FrameError, OSError) as exc:
+            frames.put(exc)
+
+    threading.Thread(target=read, name="viz-stdin", daemon=True).start()
+    first = _next(frames, stop)
+    if first is None or isinstance(first, Exception):
+        print(f"viz: error: no scenario on stdin ({first or 'end of stream'})", file=sys.stderr)
+        return EXIT_STOPPED if stop else EXIT_FAILED
+    try:
+        scenario = decode_scenario(first, run_id=run_id)
+    except WireError as exc:
+        print(f"viz: error: the first frame is not the run's scenario: {exc}", file=sys.stderr)
+        return EXIT_FAILED
+    limits = Limits.of(scenario)
+    session = Session(scenario, options, args.recording_id or run_id)
+    code = EXIT_OK
+    while True:
+        frame = _next(frames, stop)
+        if stop:
+            code = EXIT_STOPPED
+            break
+        if frame is None:
+            break
+        if isinstance(frame, Exception):
+            log.warning("stdin: %s", frame)
+            code = EXIT_FAILED
+            break
+        try:
+            session.submit(decode_telemetry(frame, limits=limits))
+        except WireError as exc:
+            session.bad += 1
+            if session.bad == 1:
+                log.warning("dropped a bad telemetry frame: %s", exc)
+    return session.finish(stop, code)
+
+
+def _next(frames: queue.SimpleQueue[Any], stop: Stop) -> Any:
+    while not stop:
+        try:
+            return frames.get(timeout=0.1)
+        except queue.Empty:
+            continue
+    return None
+
+
+def read_scenario_file(path: Path) -> Scenario:
+    try:
+        if path.suffix == ".json":
+            return scenario_from_json(path.read_text())
+        return load_scenario(path)
+    except (OSError, ScenarioError, ValueError) as exc:
+        fail(f"--scenario: {exc}")

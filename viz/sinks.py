@@ -1,0 +1,206 @@
+"""One recording stream and one thread per sink, so that a stuck viewer never holds up the file.
+
+A stream whose viewer never answers buffers up to the batcher's 100 MiB in flight and then
+blocks its log calls; spawning a viewer that cannot open a window blocks for about 11 s. Each
+sink therefore has its own stream, its own thread and its own bounded queue of steps: when a
+sink falls behind, its queue drops steps (counted) and the other sinks are not affected.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import queue
+import threading
+import time
+import urllib.parse
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import rerun as rr
+
+from viz.blueprint import default_blueprint
+from viz.options import VizOptions
+from viz.recording import RunLogger, new_stream
+from world.scenario import Scenario
+from world.telemetry import StepTelemetry
+
+log = logging.getLogger("viz")
+
+FILE_QUEUE_STEPS = 20_000
+VIEWER_QUEUE_STEPS = 2_000
+VIEWER_MEMORY_LIMIT = "25%"
+WEB_SERVER_MEMORY_LIMIT = "512MiB"
+_END = object()
+
+
+@dataclass
+class SinkStats:
+    """What one sink did: steps logged and dropped, and its error if it failed."""
+
+    logged: int = 0
+    dropped: int = 0
+    error: str | None = None
+
+
+@dataclass
+class Sink:
+    """A name, a function that connects a fresh stream to its destination, and its role."""
+
+    name: str
+    connect: Callable[[rr.RecordingStream], None]
+    is_file: bool = False
+    stats: SinkStats = field(default_factory=SinkStats)
+
+
+class SinkWorker:
+    """Logs the run to one sink from its own thread; submit never blocks."""
+
+    def __init__(self, sink: Sink, scenario: Scenario, recording_id: str) -> None:
+        self.sink = sink
+        self.scenario = scenario
+        self.recording_id = recording_id
+        size = FILE_QUEUE_STEPS if sink.is_file else VIEWER_QUEUE_STEPS
+        self._queue: queue.Queue[object] = queue.Queue(maxsize=size)
+        self._done = threading.Event()
+        # Daemon: a viewer stream stuck in the SDK must not keep the process alive.
+        self._thread = threading.Thread(target=self._run, name=f"viz-{sink.name}", daemon=True)
+        self._thread.start()
+
+    def submit(self, telemetry: StepTelemetry) -> None:
+        try:
+            self._queue.put_nowait(telemetry)
+        except queue.Full:
+            self.sink.stats.dropped += 1
+
+    def has_room(self) -> bool:
+        return not self._queue.full()
+
+    def finish(self, timeout_s: float) -> bool:
+        """Ask the thread to log what is queued and close; True once it has."""
+        deadline = time.monotonic() + timeout_s
+        while not self._done.is_set():
+            try:
+                self._queue.put(_END, timeout=0.05)
+                break
+            except queue.Full:
+                if time.monotonic() > deadline:
+                    return False
+        self._thread.join(max(0.0, deadline - time.monotonic()))
+        return self._done.is_set()
+
+    def _run(self) -> None:
+        stats = self.sink.stats
+        stream: rr.RecordingStream | None = None
+        try:
+            stream = new_stream(self.recording_id, file=self.sink.is_file)
+            self.sink.connect(stream)
+            logger = RunLogger(stream, self.scenario)
+            logger.log_static()
+            while (item := self._queue.get()) is not _END:
+                assert isinstance(item, StepTelemetry)  # only submit() puts, and only these
+                logger.log_step(item)
+                stats.logged += 1
+        except Exception as exc:  # a sink that fails is reported once; the others go on
+            stats.error = f"{type(exc).__name__}: {exc}"
+            log.error("sink %s failed: %s", self.sink.name, stats.error)
+            self._drain()
+        finally:
+            if stream is not None:
+                with contextlib.suppress(Exception):
+                    stream.flush(timeout_sec=10.0 if self.sink.is_file else 2.0)
+                with contextlib.suppress(Exception):
+                    stream.disconnect()
+            self._done.set()
+
+    def _drain(self) -> None:
+        """After a failure: keep taking (and dropping) steps until the end is asked for."""
+        while (item := self._queue.get()) is not _END:
+            del item
+            self.sink.stats.dropped += 1
+
+
+def web_viewer_url(grpc_url: str, web_port: int) -> str:
+    """The page that opens the web viewer on the data of grpc_url."""
+    host = urllib.parse.urlsplit(grpc_url.replace("rerun+http", "http", 1)).hostname
+    return f"http://{host}:{web_port}/?url={urllib.parse.quote(grpc_url, safe='')}"
+
+
+def sinks_for(
+    options: VizOptions, scenario: Scenario, *, on_url: Callable[[str], None] = print
+) -> list[Sink]:
+    """The sinks the options ask for, each with the default blueprint."""
+    blueprint = default_blueprint(scenario)
+    sinks: list[Sink] = []
+    if options.save is not None:
+        path = options.save
+
+        def save(stream: rr.RecordingStream) -> None:
+            stream.save(path, default_blueprint=blueprint)
+
+        sinks.append(Sink(f"file {path}", save, is_file=True))
+    if options.viewer:
+        port = options.grpc_port
+
+        def spawn(stream: rr.RecordingStream) -> None:
+            stream.spawn(
+                port=port,
+                memory_limit=VIEWER_MEMORY_LIMIT,
+                hide_welcome_screen=True,
+                default_blueprint=blueprint,
+            )
+
+        sinks.append(Sink("viewer", spawn))
+    if options.connect_viewer is not None:
+        url = options.connect_viewer
+
+        def connect(stream: rr.RecordingStream) -> None:
+            stream.connect_grpc(url, default_blueprint=blueprint)
+
+        sinks.append(Sink(f"viewer {url}", connect))
+    if options.serve_web:
+        grpc_port, web_port = options.grpc_port, options.web_port
+
+        def serve(stream: rr.RecordingStream) -> None:
+            grpc_url = stream.serve_grpc(
+                grpc_port=grpc_port,
+                default_blueprint=blueprint,
+                server_memory_limit=WEB_SERVER_MEMORY_LIMIT,
+            )
+            rr.serve_web_viewer(web_port=web_port, open_browser=False, connect_to=grpc_url)
+            on_url(web_viewer_url(grpc_url, web_port))
+
+        sinks.append(Sink("web viewer", serve))
+    return sinks
+
+
+class Pipeline:
+    """Every sink of one run: submit each step once, then close."""
+
+    def __init__(self, scenario: Scenario, sinks: list[Sink], recording_id: str) -> None:
+        self.sinks = sinks
+        self.workers = [SinkWorker(s, scenario, recording_id) for s in sinks]
+
+    def submit(self, telemetry: StepTelemetry) -> None:
+        for worker in self.workers:
+            worker.submit(telemetry)
+
+    def wait_room(self, timeout_s: float) -> bool:
+        """True when every file sink can take a step now; else waits timeout_s and says False."""
+        if all(w.has_room() for w in self.workers if w.sink.is_file):
+            return True
+        time.sleep(timeout_s)
+        return False
+
+    def close(self, *, file_timeout_s: float = 60.0, viewer_timeout_s: float = 3.0) -> bool:
+        """Finish every sink; True when all closed in time (files get the longer timeout)."""
+        finished = True
+        for worker in sorted(self.workers, key=lambda w: not w.sink.is_file):
+            timeout = file_timeout_s if worker.sink.is_file else viewer_timeout_s
+            if not worker.finish(timeout):
+                log.warning("sink %s did not finish within %g s", worker.sink.name, timeout)
+                finished = False
+        return finished
+
+    def stats(self) -> dict[str, SinkStats]:
+        return {s.name: s.stats for s in self.sinks}
