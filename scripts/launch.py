@@ -1,19 +1,49 @@
-"""Run a formation scenario: all robots in one process (--transport inproc) for now."""
+"""Run a formation scenario: a world and one agent process per robot over Zenoh, or in-process.
+
+`--transport zenoh` (default) spawns `python -m world` and M `python -m agents` processes,
+waits for their liveliness tokens, shows progress from the world's telemetry, and prints the
+summary from the record the world wrote. SIGINT or SIGTERM stops every process within 5 s
+(the world writes the record of the steps done); a process that dies is named with its exit
+status and the launcher exits non-zero. `--transport inproc` runs all robots in this process.
+"""
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import os
+import queue
+import signal
+import socket
+import subprocess
 import sys
+import tempfile
 import time
+from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import zenoh
 
-from agents.ccpso import StepResult
-from agents.inprocess import run_inprocess
 from scripts.cli import ProgressBar, add_scenario_arguments, fail, scenario_from_args
 from world.record import RunRecord
+from world.runtime import (
+    DEFAULT_PREFIX,
+    EXIT_FAILED,
+    EXIT_OK,
+    EXIT_STOPPED,
+    Presence,
+    StopFlag,
+    check_endpoint,
+    session_config,
+)
 from world.scenario import Scenario
+from world.wire import KeySpace, Limits, WireError, decode_telemetry, new_run_id
+
+PROJECT_ROOT = Path(__file__).resolve().parents[1]
+# SIGINT/SIGTERM to the launcher: every process gone within this, SIGKILL after it.
+STOP_GRACE_S = 4.5
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -23,9 +53,35 @@ def build_parser() -> argparse.ArgumentParser:
     )
     add_scenario_arguments(parser)
     parser.add_argument(
-        "--transport", choices=("inproc",), default="inproc", help="where the robots run"
+        "--transport",
+        choices=("zenoh", "inproc"),
+        default="zenoh",
+        help="zenoh: one process per robot and a world process; inproc: all in this process",
     )
     parser.add_argument("--out", type=Path, default=Path("run.npz"), help="run record (.npz)")
+    group = parser.add_argument_group("distributed runs (--transport zenoh)")
+    group.add_argument("--run-id", help="the run's id (default: a new unique one)")
+    group.add_argument("--prefix", default=DEFAULT_PREFIX, help="key prefix (default: %(default)s)")
+    where = group.add_mutually_exclusive_group()
+    where.add_argument(
+        "--listen",
+        metavar="ENDPOINT",
+        help="peer mode on loopback (default): the world listens here (default: a free port)",
+    )
+    where.add_argument(
+        "--connect", metavar="ENDPOINT", help="join the existing Zenoh router at ENDPOINT"
+    )
+    where.add_argument(
+        "--router",
+        metavar="ENDPOINT",
+        help="the world opens a Zenoh router listening at ENDPOINT; all others join it",
+    )
+    group.add_argument(
+        "--startup-timeout",
+        type=float,
+        default=60.0,
+        help="seconds for every process to be ready (default: %(default)s)",
+    )
     return parser
 
 
@@ -49,11 +105,27 @@ def summary(scenario: Scenario, record: RunRecord, wall_s: float) -> str:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     scenario = scenario_from_args(args)
-    if args.out.parent and not args.out.parent.exists():
+    if not args.out.parent.exists():
         fail(f"--out: folder {str(args.out.parent)!r} does not exist")
+    if args.transport == "inproc":
+        return run_local(scenario, args.out)
+    if args.startup_timeout <= 0:
+        fail(f"--startup-timeout: must be > 0, got {args.startup_timeout}")
+    try:
+        keys = KeySpace(args.run_id or new_run_id(), args.prefix)
+        network = Network.from_args(args)
+    except WireError as exc:
+        fail(str(exc))
+    return run_distributed(scenario, keys, network, args.out, args.startup_timeout)
+
+
+def run_local(scenario: Scenario, out: Path) -> int:
+    # Imported here: a distributed launcher needs none of the optimiser's compiled kernels.
+    from agents.inprocess import run_inprocess
+
     progress = ProgressBar(scenario.step_count, "steps")
 
-    def on_step(k: int, states: np.ndarray, result: StepResult) -> None:
+    def on_step(k: int, states: np.ndarray, result: object) -> None:
         progress.update(k + 1)
 
     start = time.perf_counter()
@@ -62,13 +134,248 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         progress.close()
         print("interrupted", file=sys.stderr)
-        return 130
+        return EXIT_STOPPED
     wall_s = time.perf_counter() - start
     progress.close()
-    record.save(args.out)
+    record.save(out)
     print(summary(scenario, record, wall_s))
-    print(f"record        {args.out}")
-    return 0
+    print(f"record        {out}")
+    return EXIT_OK
+
+
+# ---------------------------------------------------------------------------------------------
+# Distributed runs
+
+
+@dataclass(frozen=True)
+class Network:
+    """How the run's processes meet: their network options and the launcher's own session."""
+
+    world: tuple[str, ...]
+    agent: tuple[str, ...]
+    mode: str
+    endpoint: str
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> Network:
+        if args.router is not None:
+            ep = check_endpoint(args.router)
+            return cls(("--router", ep), ("--connect", ep), "client", ep)
+        if args.connect is not None:
+            ep = check_endpoint(args.connect)
+            return cls(("--connect", ep), ("--connect", ep), "client", ep)
+        ep = check_endpoint(args.listen or f"tcp/127.0.0.1:{free_port()}")
+        return cls(("--listen", ep), ("--peer", ep), "peer", ep)
+
+    def launcher_config(self, connect_timeout_s: float) -> zenoh.Config:
+        if self.mode == "client":
+            return session_config(
+                mode="client", connect=[self.endpoint], connect_timeout_s=connect_timeout_s
+            )
+        return session_config(mode="peer", connect=[self.endpoint])
+
+
+def free_port() -> int:
+    """A loopback TCP port free right now (the world binds it a moment later)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+class Children:
+    """The run's processes by name, started fresh (never forked from a Zenoh session)."""
+
+    def __init__(self) -> None:
+        self.procs: dict[str, subprocess.Popen[bytes]] = {}
+        self.env = dict(os.environ)
+        self.env["PYTHONPATH"] = os.pathsep.join(
+            p for p in (str(PROJECT_ROOT), os.environ.get("PYTHONPATH", "")) if p
+        )
+
+    def start(self, name: str, module: str, options: list[str]) -> None:
+        self.procs[name] = subprocess.Popen(
+            [sys.executable, "-m", module, *options], env=self.env, stdin=subprocess.DEVNULL
+        )
+
+    def exited(self) -> dict[str, int]:
+        return {n: p.returncode for n, p in self.procs.items() if p.poll() is not None}
+
+    def describe(self, name: str) -> str:
+        proc = self.procs[name]
+        code = proc.returncode
+        if code is not None and code < 0:
+            return f"{name} (pid {proc.pid}) was killed by {signal.Signals(-code).name}"
+        return f"{name} (pid {proc.pid}) exited with status {code}"
+
+    def stop(self, grace_s: float) -> None:
+        """SIGTERM to every live process, SIGKILL to any still there after grace_s."""
+        for proc in self.procs.values():
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+        deadline = time.perf_counter() + grace_s
+        for proc in self.procs.values():
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                proc.wait(timeout=max(0.0, deadline - time.perf_counter()))
+        for name, proc in self.procs.items():
+            if proc.poll() is None:
+                print(f"error: {name} (pid {proc.pid}) did not stop; killed", file=sys.stderr)
+                proc.kill()
+                proc.wait()
+
+
+@contextlib.contextmanager
+def launcher_session(
+    network: Network, children: Children, stop: StopFlag, deadline: float
+) -> Iterator[zenoh.Session | None]:
+    """The launcher's own session; None if a child died or a signal came first."""
+    session = None
+    while session is None:
+        try:
+            # Short tries, so that a dead child or a signal is noticed while a router comes up.
+            session = zenoh.open(network.launcher_config(connect_timeout_s=0.5))
+        except zenoh.ZError:
+            if stop or children.exited() or time.perf_counter() > deadline:
+                break
+    try:
+        yield session
+    finally:
+        if session is not None:
+            session.close()
+
+
+def run_distributed(
+    scenario: Scenario, keys: KeySpace, network: Network, out: Path, startup_timeout_s: float
+) -> int:
+    stop = StopFlag().install()
+    children = Children()
+    with tempfile.TemporaryDirectory(prefix="ccmpc-") as tmp:
+        scenario_file = Path(tmp) / "scenario.json"
+        scenario_file.write_text(scenario.to_json())
+        common = ["--run-id", keys.run_id, "--prefix", keys.prefix]
+        timeout = ["--startup-timeout", f"{startup_timeout_s:g}"]
+        children.start(
+            "world",
+            "world",
+            [
+                *common,
+                *timeout,
+                "--scenario",
+                str(scenario_file),
+                "--out",
+                str(out),
+                *network.world,
+            ],
+        )
+        for j in range(scenario.robot_count):
+            children.start(
+                f"agent {j}", "agents", [*common, *timeout, "--robot", str(j), *network.agent]
+            )
+        try:
+            return _supervise(scenario, keys, network, out, startup_timeout_s, children, stop)
+        finally:
+            children.stop(STOP_GRACE_S)
+
+
+def _supervise(
+    scenario: Scenario,
+    keys: KeySpace,
+    network: Network,
+    out: Path,
+    startup_timeout_s: float,
+    children: Children,
+    stop: StopFlag,
+) -> int:
+    start = time.perf_counter()
+    deadline = start + startup_timeout_s
+    events: queue.SimpleQueue[tuple[str, object, object]] = queue.SimpleQueue()
+    presence = Presence(keys)
+    robots = set(range(scenario.robot_count))
+    limits = Limits.of(scenario)
+    progress = ProgressBar(scenario.step_count, "steps")
+    ready_at: float | None = None
+    with launcher_session(network, children, stop, deadline) as session:
+        if session is not None:
+            watch = session.liveliness().declare_subscriber(
+                keys.presence(),
+                lambda s: events.put(("presence", str(s.key_expr), s.kind == zenoh.SampleKind.PUT)),
+                history=True,
+            )
+            telemetry = session.declare_subscriber(
+                keys.telemetry(), lambda s: events.put(("telemetry", s.payload, None))
+            )
+        while True:
+            if stop:
+                progress.close()
+                return _stopped(children, out, stop)
+            exited = children.exited()
+            if exited.get("world") == EXIT_OK:
+                break
+            failed = [n for n, code in exited.items() if code != EXIT_OK or n == "world"]
+            if failed:
+                progress.close()
+                return _failed(children, failed)
+            if ready_at is None and time.perf_counter() > deadline:
+                progress.close()
+                print(
+                    f"error: not ready after {startup_timeout_s:g} s (world token "
+                    f"{'seen' if presence.world else 'missing'}, robots not ready: "
+                    f"{sorted(robots - presence.ready)})",
+                    file=sys.stderr,
+                )
+                return EXIT_FAILED
+            try:
+                kind, a, b = events.get(timeout=0.05)
+            except queue.Empty:
+                continue
+            if kind == "presence":
+                presence.update(str(a), bool(b))
+                if ready_at is None and presence.world and robots <= presence.ready:
+                    ready_at = time.perf_counter()
+            else:
+                with contextlib.suppress(WireError):
+                    progress.update(decode_telemetry(a, limits=limits).k + 1)  # type: ignore[arg-type]
+        if session is not None:
+            watch.undeclare()
+            telemetry.undeclare()
+    end = time.perf_counter()
+    progress.close()
+    # The agents leave on the world's last states, before the world exits.
+    for proc in children.procs.values():
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            proc.wait(timeout=max(0.0, end + STOP_GRACE_S - time.perf_counter()))
+    exited = children.exited()
+    failed = [n for n in children.procs if exited.get(n) != EXIT_OK]
+    if failed:
+        return _failed(children, failed)
+    record = RunRecord.load(out)
+    print(summary(scenario, record, end - (ready_at if ready_at is not None else start)))
+    print(f"startup       {(ready_at or start) - start:.2f} s until every process was ready")
+    print(f"run id        {keys.run_id}")
+    print(f"record        {out}")
+    return EXIT_OK
+
+
+def _failed(children: Children, failed: list[str]) -> int:
+    # A process killed by a signal is the likeliest cause; the others followed it.
+    failed.sort(key=lambda n: (children.procs[n].returncode or 0) >= 0)
+    for name in failed:
+        if children.procs[name].poll() is None:
+            print(f"error: {name} (pid {children.procs[name].pid}) did not exit", file=sys.stderr)
+        else:
+            print(f"error: {children.describe(name)}", file=sys.stderr)
+    return EXIT_FAILED
+
+
+def _stopped(children: Children, out: Path, stop: StopFlag) -> int:
+    children.stop(STOP_GRACE_S)
+    name = signal.Signals(stop.signal or signal.SIGINT).name
+    world = children.procs["world"].returncode
+    if world in (EXIT_OK, EXIT_STOPPED, EXIT_FAILED):  # the world wrote its record
+        steps = len(RunRecord.load(out).inputs)
+        print(f"stopped by {name}: record of {steps} steps in {out}", file=sys.stderr)
+    else:
+        print(f"stopped by {name}: {children.describe('world')}, no record", file=sys.stderr)
+    return EXIT_STOPPED
 
 
 if __name__ == "__main__":

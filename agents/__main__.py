@@ -1,0 +1,59 @@
+"""`python -m agents`: one robot's agent process of a distributed run (see agents/process.py)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from world.runtime import (
+    DEFAULT_ENDPOINT,
+    EXIT_BAD_INPUT,
+    StopFlag,
+    add_session_arguments,
+    config_from_args,
+    setup_logging,
+)
+from world.wire import KeySpace, WireError
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m agents",
+        description="One robot of a distributed run: fetches the scenario from the world, "
+        "runs its controller in synchronous rounds with its neighbours, sends its inputs.",
+    )
+    parser.add_argument("--run-id", required=True, help="the run's id (its key space)")
+    parser.add_argument("--robot", type=int, required=True, help="this robot's index (0-based)")
+    parser.add_argument(
+        "--startup-timeout", type=float, default=60.0, help="seconds to wait for the run"
+    )
+    add_session_arguments(parser, listen_default=None, peer_default=DEFAULT_ENDPOINT)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    setup_logging(f"agent {args.robot}")
+    try:
+        if args.robot < 0:
+            raise WireError(f"--robot: must be >= 0, got {args.robot}")
+        if args.startup_timeout <= 0:
+            raise WireError(f"--startup-timeout: must be > 0, got {args.startup_timeout}")
+        keys = KeySpace(args.run_id, args.prefix)
+        config = config_from_args(
+            args,
+            listen_default=None,
+            peer_default=DEFAULT_ENDPOINT,
+            connect_timeout_s=args.startup_timeout,
+        )
+    except WireError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    from agents.process import run_agent  # after the checks: bad input fails fast
+
+    stop = StopFlag().install()
+    return run_agent(keys, args.robot, config, startup_timeout_s=args.startup_timeout, stop=stop)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,105 @@
+"""`python -m world`: the world process of a distributed run (see world/process.py)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import NoReturn
+
+from world.process import run_world
+from world.runtime import (
+    DEFAULT_ENDPOINT,
+    EXIT_BAD_INPUT,
+    StopFlag,
+    add_session_arguments,
+    check_endpoint,
+    config_from_args,
+    setup_logging,
+)
+from world.scenario import (
+    Scenario,
+    ScenarioError,
+    default_scenario,
+    load_scenario,
+    scenario_from_json,
+    with_overrides,
+)
+from world.wire import KeySpace, WireError
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m world",
+        description="The world of a distributed run: owns the plant, serves the scenario, "
+        "applies the agents' inputs in lockstep and writes the run record.",
+    )
+    parser.add_argument("--run-id", required=True, help="the run's id (its key space)")
+    parser.add_argument(
+        "--scenario",
+        type=Path,
+        help="TOML scenario, or the JSON of a resolved one (default: the paper's)",
+    )
+    parser.add_argument("--seed", type=int, help="override run.seed")
+    parser.add_argument("--duration", type=float, help="override run.duration_s (seconds)")
+    parser.add_argument("--out", type=Path, default=Path("run.npz"), help="run record (.npz)")
+    parser.add_argument(
+        "--router",
+        metavar="ENDPOINT",
+        help="open the session as a Zenoh router listening here (agents then --connect to it)",
+    )
+    parser.add_argument(
+        "--startup-timeout", type=float, default=60.0, help="seconds to wait for the agents"
+    )
+    add_session_arguments(parser, listen_default=DEFAULT_ENDPOINT, peer_default=None)
+    return parser
+
+
+def fail(message: str) -> NoReturn:
+    print(f"error: {message}", file=sys.stderr)
+    raise SystemExit(EXIT_BAD_INPUT)
+
+
+def read_scenario(args: argparse.Namespace) -> Scenario:
+    try:
+        if args.scenario is None:
+            scenario = default_scenario()
+        elif args.scenario.suffix == ".json":
+            try:
+                text = args.scenario.read_text()
+            except OSError as exc:
+                raise ScenarioError(f"cannot read {str(args.scenario)!r}: {exc.strerror}") from None
+            scenario = scenario_from_json(text)
+        else:
+            scenario = load_scenario(args.scenario)
+        return with_overrides(scenario, seed=args.seed, duration_s=args.duration)
+    except (ScenarioError, ValueError) as exc:
+        fail(f"--scenario: {exc}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    log = setup_logging("world")
+    scenario = read_scenario(args)
+    if not args.out.parent.exists():
+        fail(f"--out: folder {str(args.out.parent)!r} does not exist")
+    if args.startup_timeout <= 0:
+        fail(f"--startup-timeout: must be > 0, got {args.startup_timeout}")
+    try:
+        keys = KeySpace(args.run_id, args.prefix)
+        if args.router is not None:
+            check_endpoint(args.router)
+        config = config_from_args(
+            args, listen_default=DEFAULT_ENDPOINT, peer_default=None, router=args.router
+        )
+    except WireError as exc:
+        fail(str(exc))
+    stop = StopFlag().install()
+    log.debug("run %s: %d robots, %d steps", keys.run_id, scenario.robot_count, scenario.step_count)
+    return run_world(
+        scenario, keys, config, args.out, startup_timeout_s=args.startup_timeout, stop=stop
+    )
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,265 @@
+"""The world process: owns the plant, publishes states, applies each step's inputs in lockstep.
+
+Lockstep: the world publishes every robot's state at t_k, waits until every robot's report for
+step k has arrived, advances the plant by dt with the reported inputs, publishes the step's
+telemetry, and goes on. Its record is built from the same arrays as the in-process loop's, so a
+run is the same record whatever the transport. After the last step it publishes the states at
+t_K (the agents' signal to leave) and waits briefly for them to go.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from world.plant import advance_plant
+from world.record import RunRecord, build_record
+from world.runtime import (
+    EXIT_FAILED,
+    EXIT_OK,
+    EXIT_STOPPED,
+    Event,
+    Inbox,
+    Presence,
+    RunFailedError,
+    StopFlag,
+    StopRequestedError,
+    open_session,
+)
+from world.scenario import Scenario
+from world.telemetry import StepTelemetry
+from world.wire import (
+    DropCounter,
+    KeySpace,
+    Limits,
+    StepReport,
+    WireError,
+    decode_report,
+    encode_scenario,
+    encode_state,
+    encode_telemetry,
+)
+
+log = logging.getLogger("world")
+
+# How long the world waits for the agents to leave after the last step.
+LEAVE_TIMEOUT_S = 5.0
+
+
+def per_step_arrays(steps: int, robots: int, generations: int) -> dict[str, np.ndarray]:
+    """The record's (K, M, ...) per-step arrays, filled as the in-process loop fills them."""
+    return {
+        "repaired": np.zeros((steps, robots), dtype=bool),
+        "generations": np.zeros((steps, robots), dtype=np.int64),
+        "terminal_residual": np.zeros((steps, robots)),
+        "opening_residual": np.zeros((steps, robots)),
+        "cost": np.zeros((steps, robots)),
+        "cost_history": np.full((steps, robots, generations), np.nan),
+        "compute_s": np.zeros((steps, robots)),
+        "deadline_met": np.ones((steps, robots), dtype=bool),
+        "stale_bests": np.zeros((steps, robots), dtype=np.int64),
+        "input_missing": np.zeros((steps, robots), dtype=bool),
+    }
+
+
+def store_report(per_step: dict[str, np.ndarray], report: StepReport) -> None:
+    k, j = report.k, report.robot
+    per_step["repaired"][k, j] = report.repaired
+    per_step["generations"][k, j] = report.generations
+    per_step["terminal_residual"][k, j] = report.terminal_residual
+    per_step["opening_residual"][k, j] = report.opening_residual
+    per_step["cost"][k, j] = report.cost
+    width = min(len(report.cost_history), per_step["cost_history"].shape[2])
+    per_step["cost_history"][k, j, :width] = report.cost_history[:width]
+    per_step["compute_s"][k, j] = report.compute_s
+    per_step["deadline_met"][k, j] = report.deadline_met
+    per_step["stale_bests"][k, j] = report.stale_bests
+
+
+class World:
+    """The run's true states and its record so far; `run` drives it over a Zenoh session."""
+
+    def __init__(self, scenario: Scenario, keys: KeySpace, stop: StopFlag) -> None:
+        self.scenario = scenario
+        self.keys = keys
+        self.stop = stop
+        self.limits = Limits.of(scenario)
+        steps, robots = scenario.step_count, scenario.robot_count
+        self.states = np.empty((steps + 1, robots, 3))
+        self.states[0] = scenario.initial
+        self.inputs = np.empty((steps, robots, 2))
+        self.plans = np.empty((steps, robots, scenario.mpc.horizon_steps, 2))
+        self.per_step = per_step_arrays(steps, robots, scenario.ccpso.generations)
+        self.done = 0  # steps applied
+        self.drops = DropCounter(log)
+        self.agent_drops = np.zeros(robots, dtype=np.int64)
+        self.inbox = Inbox()
+        self.presence = Presence(keys)
+        self.running = False
+        self.reports: dict[int, StepReport] = {}
+
+    def record(self) -> RunRecord:
+        """The record of the steps applied so far (all of them after a complete run)."""
+        k = self.done
+        return build_record(
+            self.scenario,
+            self.states[: k + 1].copy(),
+            self.inputs[:k].copy(),
+            self.plans[:k].copy(),
+            {name: values[:k].copy() for name, values in self.per_step.items()},
+            dropped_messages=int(self.drops.total + self.agent_drops.sum()),
+        )
+
+    def run(self, session: zenoh.Session, *, startup_timeout_s: float) -> None:
+        keys, robots = self.keys, range(self.scenario.robot_count)
+        # Declarations first, the token last: whoever sees the token can use all of them.
+        subscribers = [
+            session.declare_subscriber(keys.report(j), self.inbox.on_sample(j)) for j in robots
+        ]
+        reply = encode_scenario(self.scenario, keys.run_id)
+        queryable = session.declare_queryable(
+            keys.scenario(), lambda query: query.reply(keys.scenario(), reply)
+        )
+        presence = session.liveliness().declare_subscriber(
+            keys.presence(), self.inbox.on_presence, history=True
+        )
+        state_pubs = [
+            session.declare_publisher(
+                keys.state(j), congestion_control=zenoh.CongestionControl.BLOCK, express=True
+            )
+            for j in robots
+        ]
+        # Observers must never stall the run: telemetry is dropped for a slow one.
+        telemetry = session.declare_publisher(
+            keys.telemetry(), congestion_control=zenoh.CongestionControl.DROP
+        )
+        token = session.liveliness().declare_token(keys.alive_world())
+        try:
+            self._wait_ready(startup_timeout_s)
+            self.running = True
+            for k in range(self.scenario.step_count):
+                for j in robots:
+                    state_pubs[j].put(encode_state(k, j, self.states[k, j]))
+                self._collect(k)
+                self._apply(k)
+                telemetry.put(encode_telemetry(self.telemetry(k)))
+            final = self.scenario.step_count
+            for j in robots:
+                state_pubs[j].put(encode_state(final, j, self.states[final, j]))
+            self.running = False
+            self._wait_leave()
+        finally:
+            token.undeclare()
+            for entity in (*subscribers, queryable, presence, *state_pubs, telemetry):
+                entity.undeclare()
+
+    def telemetry(self, k: int) -> StepTelemetry:
+        per_step = self.per_step
+        return StepTelemetry(
+            k=k,
+            t_s=k * self.scenario.run.dt_s,
+            states=self.states[k],
+            inputs=self.inputs[k],
+            plans=self.plans[k],
+            repaired=per_step["repaired"][k],
+            terminal_residual=per_step["terminal_residual"][k],
+            opening_residual=per_step["opening_residual"][k],
+            generations=per_step["generations"][k],
+            cost_history=per_step["cost_history"][k],
+            deadline_met=per_step["deadline_met"][k],
+            input_missing=per_step["input_missing"][k],
+            stale_bests=per_step["stale_bests"][k],
+            compute_s=per_step["compute_s"][k],
+        )
+
+    def _wait_ready(self, timeout_s: float) -> None:
+        deadline = time.perf_counter() + timeout_s
+        wanted = set(range(self.scenario.robot_count))
+        while not wanted <= self.presence.ready:
+            event = self.inbox.get(self.stop, deadline)
+            if event is None:
+                missing = sorted(wanted - self.presence.ready)
+                raise RunFailedError(f"robots {missing} not ready after {timeout_s:g} s")
+            self._handle(event, step=-1)  # no report is valid before its state is out
+
+    def _collect(self, k: int) -> None:
+        self.reports = {}
+        while len(self.reports) < self.scenario.robot_count:
+            event = self.inbox.get(self.stop)
+            if event is not None:
+                self._handle(event, step=k)
+
+    def _apply(self, k: int) -> None:
+        for j, report in self.reports.items():
+            self.inputs[k, j] = report.input
+            self.plans[k, j] = report.plan
+            store_report(self.per_step, report)
+            self.agent_drops[j] = report.dropped_messages
+        self.states[k + 1] = advance_plant(self.scenario, self.states[k], self.inputs[k])
+        self.done = k + 1
+
+    def _wait_leave(self) -> None:
+        deadline = time.perf_counter() + LEAVE_TIMEOUT_S
+        while self.presence.alive:
+            event = self.inbox.get(self.stop, deadline)
+            if event is None:
+                log.warning("robots %s still present at the end", sorted(self.presence.alive))
+                return
+            self._handle(event, step=-1)
+
+    def _handle(self, event: Event, *, step: int) -> None:
+        kind, tag, value = event
+        if kind == "presence":
+            left = self.presence.update(tag, value)
+            if left is not None and self.running:
+                raise RunFailedError(f"{left} left the run during step {self.done}")
+            return
+        robot: int = tag
+        source = self.keys.report(robot)
+        try:
+            report = decode_report(value, robot=robot, limits=self.limits, step=step)
+            if robot in self.reports:
+                raise WireError(f"a second report for step {step}")
+        except WireError as exc:
+            self.drops.drop(source, exc)
+            return
+        self.reports[robot] = report
+
+
+def run_world(
+    scenario: Scenario,
+    keys: KeySpace,
+    config: zenoh.Config,
+    out: Path,
+    *,
+    startup_timeout_s: float,
+    stop: StopFlag,
+) -> int:
+    """Run the world until the scenario ends or a signal; write the record; the exit code."""
+    world = World(scenario, keys, stop)
+    try:
+        session = open_session(config)
+    except zenoh.ZError as exc:
+        log.error("cannot open a Zenoh session: %s", str(exc).split(" at ")[0])
+        return EXIT_FAILED
+    code = EXIT_OK
+    try:
+        with session:
+            world.run(session, startup_timeout_s=startup_timeout_s)
+    except StopRequestedError as exc:
+        log.warning("stopped by %s after %d of %d steps", exc, world.done, scenario.step_count)
+        code = EXIT_STOPPED
+    except RunFailedError as exc:
+        log.error("%s", exc)
+        code = EXIT_FAILED
+    finally:
+        world.record().save(out)
+    if world.drops.total or world.agent_drops.any():
+        log.warning(
+            "%s; the agents reported %d", world.drops.summary(), int(world.agent_drops.sum())
+        )
+    return code

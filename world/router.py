@@ -1,0 +1,54 @@
+"""`python -m world.router`: a Zenoh router for runs that span hosts (no zenohd binary needed).
+
+Worlds, agents and launchers on any host join it with `--connect ENDPOINT`; any number of runs
+can share it, each in its own key space. Runs until SIGINT or SIGTERM.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+import zenoh
+
+from world.runtime import (
+    DEFAULT_ENDPOINT,
+    EXIT_BAD_INPUT,
+    EXIT_FAILED,
+    EXIT_OK,
+    StopFlag,
+    open_session,
+    session_config,
+)
+from world.wire import WireError
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m world.router", description=__doc__)
+    parser.add_argument(
+        "--listen", metavar="ENDPOINT", default=DEFAULT_ENDPOINT, help="default: %(default)s"
+    )
+    args = parser.parse_args(argv)
+    try:
+        config = session_config(mode="router", listen=[args.listen])
+    except WireError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    stop = StopFlag().install()
+    try:
+        session = open_session(config)
+    except zenoh.ZError as exc:  # the endpoint is taken, or not an address of this host
+        print(
+            f"error: cannot listen on {args.listen}: {str(exc).split(' at ')[0]}", file=sys.stderr
+        )
+        return EXIT_FAILED
+    with session:
+        print(f"router listening on {args.listen}", flush=True)
+        while not stop:
+            time.sleep(0.1)
+    return EXIT_OK
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,259 @@
+"""What the run's processes share: Zenoh session configs, stop signals, an inbox, presence."""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import logging
+import queue
+import re
+import signal
+import sys
+import time
+from collections.abc import Callable, Iterator, Sequence
+from typing import Any
+
+import zenoh
+
+from world.wire import DEFAULT_PREFIX, KeySpace, WireError
+
+EXIT_OK = 0
+EXIT_FAILED = 1
+EXIT_BAD_INPUT = 2
+EXIT_STOPPED = 130
+
+MODES = ("peer", "client", "router")
+LOOPBACK_ANY_PORT = "tcp/127.0.0.1:0"
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+
+_ENDPOINT = re.compile(r"(tcp|udp|tls|quic|ws)/(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9_.-]+):(\d{1,5})")
+
+
+def check_endpoint(endpoint: str) -> str:
+    """`proto/host:port`, e.g. tcp/127.0.0.1:7447 or tcp/[::1]:7447 (port 0: any free one)."""
+    match = _ENDPOINT.fullmatch(endpoint)
+    if match is None or int(match.group(3)) > 65535:
+        raise WireError(
+            f"endpoint: must be proto/host:port (e.g. {DEFAULT_ENDPOINT}), got {endpoint!r}"
+        )
+    return endpoint
+
+
+def session_config(
+    *,
+    mode: str = "peer",
+    listen: Sequence[str] = (),
+    connect: Sequence[str] = (),
+    connect_timeout_s: float = 60.0,
+    lease_s: float | None = None,
+) -> zenoh.Config:
+    """A Zenoh config with multicast scouting off and only the given endpoints.
+
+    peer: listens on `listen` (default: any free loopback port, so that gossip can link every
+    peer of the run directly; peers do not route for each other), connects to `connect`.
+    client: connects to the router at `connect`, waiting up to connect_timeout_s for it.
+    router: listens on `listen`, routes for clients (no zenohd binary needed).
+    lease_s: how long a silent (e.g. SIGSTOPped) session keeps its liveliness tokens.
+    """
+    if mode not in MODES:
+        raise WireError(f"mode: must be one of {', '.join(MODES)}, got {mode!r}")
+    listen = [check_endpoint(e) for e in listen]
+    connect = [check_endpoint(e) for e in connect]
+    if mode == "peer" and not listen:
+        listen = [LOOPBACK_ANY_PORT]
+    if mode == "client" and (listen or not connect):
+        raise WireError("client mode: needs a router to --connect to and listens on nothing")
+    if mode == "router" and not listen:
+        raise WireError("router mode: needs an endpoint to listen on")
+    config = zenoh.Config()
+    config.insert_json5("mode", json.dumps(mode))
+    config.insert_json5("scouting/multicast/enabled", "false")
+    config.insert_json5("listen/endpoints", json.dumps(listen))
+    config.insert_json5("connect/endpoints", json.dumps(connect))
+    config.insert_json5(
+        "connect/retry",
+        json.dumps({"period_init_ms": 50, "period_max_ms": 1000, "period_increase_factor": 2}),
+    )
+    if mode == "client":
+        config.insert_json5("connect/timeout_ms", json.dumps(round(connect_timeout_s * 1000)))
+    if lease_s is not None:
+        config.insert_json5("transport/link/tx/lease", json.dumps(round(lease_s * 1000)))
+    return config
+
+
+def add_session_arguments(
+    parser: argparse.ArgumentParser, *, listen_default: str | None, peer_default: str | None
+) -> None:
+    """The same network options for the world, the agents and the launcher."""
+    group = parser.add_argument_group("network (Zenoh; multicast scouting is always off)")
+    group.add_argument(
+        "--listen",
+        metavar="ENDPOINT",
+        help=f"peer mode: listen here (default: {listen_default or LOOPBACK_ANY_PORT})",
+    )
+    group.add_argument(
+        "--peer",
+        metavar="ENDPOINT",
+        action="append",
+        help="peer mode: connect to this peer"
+        + (f" (default: {peer_default})" if peer_default else ""),
+    )
+    group.add_argument(
+        "--connect", metavar="ENDPOINT", help="client mode: join the Zenoh router at ENDPOINT"
+    )
+    group.add_argument("--prefix", default=DEFAULT_PREFIX, help="key prefix (default: %(default)s)")
+
+
+def config_from_args(
+    args: argparse.Namespace,
+    *,
+    listen_default: str | None,
+    peer_default: str | None,
+    router: str | None = None,
+    connect_timeout_s: float = 60.0,
+) -> zenoh.Config:
+    """The session config the options describe (router: listen there in router mode)."""
+    if router is not None:
+        if args.connect or args.peer:
+            raise WireError("--router: cannot be combined with --connect or --peer")
+        return session_config(mode="router", listen=[router])
+    if args.connect is not None:
+        if args.listen or args.peer:
+            raise WireError("--connect: a client cannot also --listen or --peer")
+        return session_config(
+            mode="client", connect=[args.connect], connect_timeout_s=connect_timeout_s
+        )
+    listen = [args.listen or listen_default or LOOPBACK_ANY_PORT]
+    peers = args.peer if args.peer else ([peer_default] if peer_default else [])
+    return session_config(mode="peer", listen=listen, connect=peers)
+
+
+def setup_logging(name: str) -> logging.Logger:
+    """Warnings and errors on stderr, one line each, prefixed with the process's name."""
+    logging.basicConfig(
+        stream=sys.stderr, level=logging.WARNING, format=f"{name}: %(levelname)s: %(message)s"
+    )
+    return logging.getLogger(name)
+
+
+# ---------------------------------------------------------------------------------------------
+# Signals
+
+
+class StopRequestedError(Exception):
+    """SIGINT or SIGTERM arrived: finish cleanly."""
+
+
+class RunFailedError(Exception):
+    """The run cannot go on (a process left, a deadline passed); the message says why."""
+
+
+class StopFlag:
+    """Set by the first SIGINT or SIGTERM; later ones are ignored so that shutdown can finish."""
+
+    def __init__(self) -> None:
+        self.signal: int | None = None
+
+    def install(self) -> StopFlag:
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(signum, self._handle)
+        return self
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        if self.signal is None:
+            self.signal = signum
+
+    def __bool__(self) -> bool:
+        return self.signal is not None
+
+    def check(self) -> None:
+        if self.signal is not None:
+            raise StopRequestedError(signal.Signals(self.signal).name)
+
+
+@contextlib.contextmanager
+def signals_kill() -> Iterator[None]:
+    """While Zenoh opens (a call Python cannot interrupt), let SIGINT/SIGTERM end the process."""
+    previous = {s: signal.signal(s, signal.SIG_DFL) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+
+
+def open_session(config: zenoh.Config) -> zenoh.Session:
+    with signals_kill():
+        return zenoh.open(config)
+
+
+# ---------------------------------------------------------------------------------------------
+# Receiving
+
+# ("data", tag, payload) from a subscriber, ("presence", key, present) from liveliness.
+Event = tuple[str, Any, Any]
+
+
+class Inbox:
+    """Everything a process receives, in arrival order.
+
+    Zenoh callbacks only enqueue, so subscribers always drain and a reliable publisher never
+    blocks on this process; the main loop decodes and validates.
+    """
+
+    def __init__(self) -> None:
+        self._queue: queue.SimpleQueue[Event] = queue.SimpleQueue()
+
+    def on_sample(self, tag: Any) -> Callable[[zenoh.Sample], None]:
+        put = self._queue.put
+
+        def enqueue(sample: zenoh.Sample) -> None:
+            put(("data", tag, sample.payload))
+
+        return enqueue
+
+    def on_presence(self, sample: zenoh.Sample) -> None:
+        self._queue.put(("presence", str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))
+
+    def get(self, stop: StopFlag, deadline: float | None = None) -> Event | None:
+        """The next event; None once `deadline` (perf_counter) passes. Raises StopRequestedError."""
+        while True:
+            stop.check()
+            wait_s = 0.1
+            if deadline is not None:
+                wait_s = min(wait_s, deadline - time.perf_counter())
+                if wait_s <= 0:
+                    return None
+            try:
+                return self._queue.get(timeout=wait_s)
+            except queue.Empty:
+                continue
+
+
+class Presence:
+    """Which of the run's processes hold their liveliness tokens."""
+
+    def __init__(self, keys: KeySpace) -> None:
+        self.keys = keys
+        self.world = False
+        self.alive: set[int] = set()
+        self.ready: set[int] = set()
+
+    def update(self, key: str, present: bool) -> str | None:
+        """Apply one token change; returns "world" or "robot j" when that process left."""
+        parsed = self.keys.parse_presence(key)
+        if parsed is None:
+            return None
+        kind, robot = parsed
+        if robot is None:
+            left = self.world and not present
+            self.world = present
+            return "world" if left else None
+        tokens = self.alive if kind == "alive" else self.ready
+        left = robot in tokens and not present
+        if present:
+            tokens.add(robot)
+        else:
+            tokens.discard(robot)
+        return f"robot {robot}" if left and kind == "alive" else None

@@ -1,0 +1,627 @@
+"""The wire protocol of a run: its key space, its msgpack messages and their validation.
+
+Every key of a run lives under `<prefix>/<run-id>/`, built by the KeySpace methods below and
+nowhere else; the default prefix carries the schema version, so runs of different schemas never
+meet. A message is a msgpack map with string keys: the schema version `v`, its `kind`, the step
+`k` (and the exchange number `l` for bests), its `sender`, and its fields; arrays travel as
+{dtype, shape, data} with the raw little-endian bytes, exact on a round trip.
+
+Decoding is validation: a payload is size-capped before msgpack sees it, then every field is
+checked for type, shape, finiteness, bounds, sender (it must match the key the payload came on)
+and step/number (stale or ahead of the receiver's window). Anything wrong raises WireError, the
+one error type of this module; receivers count it in a DropCounter and carry on.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import re
+import secrets
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import msgpack
+import numpy as np
+
+from world.scenario import Scenario, ScenarioError, scenario_from_json
+from world.telemetry import StepTelemetry
+
+SCHEMA_VERSION = 1
+DEFAULT_PREFIX = f"ccmpc/v{SCHEMA_VERSION}"
+WORLD = "world"  # the sender of states, telemetry and the scenario
+
+# Plans and inputs may exceed the box by round-off (an optimiser's bound handling), never more.
+BOUND_TOLERANCE = 1e-9
+# |x|, |y| beyond this are not a robot on a floor: garbage.
+MAX_POSITION_M = 1e6
+# Longest cost history a report may carry (the SQP baseline need not run L generations).
+MAX_HISTORY = 4096
+MAX_SCENARIO_BYTES = 1 << 20
+_HEADER_BYTES = 512  # msgpack map keys, scalars and array headers of any message, generously
+
+
+class WireError(ValueError):
+    """A key, payload or endpoint that cannot be used; the message says why."""
+
+
+class Payload(Protocol):
+    """bytes, or a zenoh.ZBytes (sized, copied out only after the size check)."""
+
+    def __len__(self) -> int: ...
+
+
+# ---------------------------------------------------------------------------------------------
+# Key space
+
+_SEGMENT = re.compile(r"[A-Za-z0-9_.-]{1,64}")
+
+
+def check_run_id(run_id: str) -> str:
+    """A run id is one key segment: letters, digits, '_', '-', '.' (at most 64)."""
+    if not isinstance(run_id, str) or not _SEGMENT.fullmatch(run_id):
+        raise WireError(f"run id: must be 1-64 letters, digits, '_', '-' or '.', got {run_id!r}")
+    return run_id
+
+
+def check_prefix(prefix: str) -> str:
+    """A prefix is one or more '/'-separated segments (no wildcards)."""
+    if not isinstance(prefix, str) or not all(_SEGMENT.fullmatch(s) for s in prefix.split("/")):
+        raise WireError(
+            f"key prefix: must be '/'-separated segments of letters, digits, '_', '-' or '.', "
+            f"got {prefix!r}"
+        )
+    return prefix
+
+
+def new_run_id() -> str:
+    """Unique enough for one machine and one day: time to the second plus 24 random bits."""
+    return f"{time.strftime('%Y%m%d-%H%M%S')}-{secrets.token_hex(3)}"
+
+
+@dataclass(frozen=True)
+class KeySpace:
+    """Every key expression of one run."""
+
+    run_id: str
+    prefix: str = DEFAULT_PREFIX
+
+    def __post_init__(self) -> None:
+        check_run_id(self.run_id)
+        check_prefix(self.prefix)
+
+    @property
+    def root(self) -> str:
+        return f"{self.prefix}/{self.run_id}"
+
+    def state(self, robot: int) -> str:
+        """World -> robot and its neighbours: the robot's true state at t_k."""
+        return f"{self.root}/robot/{robot}/state"
+
+    def best(self, robot: int) -> str:
+        """Robot -> its neighbours: its opening plan (l = 0) or global best of generation l."""
+        return f"{self.root}/robot/{robot}/best"
+
+    def report(self, robot: int) -> str:
+        """Robot -> world: its input for step k and what the record says about the step."""
+        return f"{self.root}/robot/{robot}/input"
+
+    def telemetry(self) -> str:
+        """World -> observers: one StepTelemetry per step."""
+        return f"{self.root}/telemetry"
+
+    def scenario(self) -> str:
+        """The world's queryable: the resolved scenario."""
+        return f"{self.root}/scenario"
+
+    def alive_world(self) -> str:
+        return f"{self.root}/alive/world"
+
+    def alive_robot(self, robot: int) -> str:
+        """Declared once the agent subscribes to everything it needs."""
+        return f"{self.root}/alive/robot/{robot}"
+
+    def ready_robot(self, robot: int) -> str:
+        """Declared once the agent also sees its neighbours' alive tokens, i.e. they see its
+        subscriptions: from then on nothing it publishes to them is lost."""
+        return f"{self.root}/ready/robot/{robot}"
+
+    def presence(self) -> str:
+        """Every liveliness token of the run."""
+        return f"{self.root}/**"
+
+    def parse_presence(self, key: str) -> tuple[str, int | None] | None:
+        """("alive", None) for the world, ("alive" | "ready", j) for robot j, None otherwise."""
+        head = self.root + "/"
+        if not key.startswith(head):
+            return None
+        parts = key[len(head) :].split("/")
+        if parts == ["alive", "world"]:
+            return ("alive", None)
+        robot = len(parts) == 3 and parts[0] in ("alive", "ready") and parts[1] == "robot"
+        if robot and parts[2].isdigit() and len(parts[2]) <= 6:
+            return (parts[0], int(parts[2]))
+        return None
+
+
+def telemetry_key(run_id: str, prefix: str = DEFAULT_PREFIX) -> str:
+    """The key the world publishes each step's telemetry on."""
+    return KeySpace(run_id, prefix).telemetry()
+
+
+# ---------------------------------------------------------------------------------------------
+# What a valid message of a run can hold
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Shapes and bounds of one run's messages, from its resolved scenario."""
+
+    robots: int
+    horizon_steps: int
+    generations: int
+    steps: int
+    v_max_mps: float
+    omega_max_radps: float
+
+    @classmethod
+    def of(cls, scenario: Scenario) -> Limits:
+        return cls(
+            robots=scenario.robot_count,
+            horizon_steps=scenario.mpc.horizon_steps,
+            generations=scenario.ccpso.generations,
+            steps=scenario.step_count,
+            v_max_mps=scenario.model.v_max_mps,
+            omega_max_radps=scenario.model.omega_max_radps,
+        )
+
+    def max_bytes(self, kind: str) -> int:
+        """Size cap of a payload of `kind`, checked before decoding."""
+        n, m, h = self.horizon_steps, self.robots, max(self.generations, MAX_HISTORY)
+        floats = {
+            "state": 3,
+            "best": 2 * n,
+            "report": 2 + 2 * n + h,
+            "telemetry": m * (3 + 2 + 2 * n + 5 + self.generations),
+        }[kind]
+        return 2 * _HEADER_BYTES + 8 * floats
+
+
+# ---------------------------------------------------------------------------------------------
+# Messages
+
+
+@dataclass(frozen=True)
+class StateMessage:
+    """Robot `robot`'s true state at t_k: state (3,) [x_m, y_m, theta_rad]."""
+
+    k: int
+    robot: int
+    state: np.ndarray
+
+
+@dataclass(frozen=True)
+class BestMessage:
+    """Robot `robot`'s plan of exchange number l in step k: plan (N, 2) [v_mps, omega_radps]."""
+
+    k: int
+    number: int
+    robot: int
+    plan: np.ndarray
+
+
+@dataclass(frozen=True)
+class StepReport:
+    """What robot `robot` sends the world for step k: its input and the record's fields.
+
+    input: (2,) [v_mps, omega_radps] to apply over [t_k, t_k + dt); plan: (N, 2) final plan;
+    cost_history: (H,) global-best cost per generation (NaN past the last); compute_s: wall time
+    of the step's optimisation; dropped_messages: bad payloads this agent has dropped so far.
+    """
+
+    k: int
+    robot: int
+    input: np.ndarray
+    plan: np.ndarray
+    repaired: bool
+    terminal_residual: float
+    opening_residual: float
+    generations: int
+    cost: float
+    cost_history: np.ndarray
+    compute_s: float
+    deadline_met: bool = True
+    stale_bests: int = 0
+    dropped_messages: int = 0
+
+
+def encode_state(k: int, robot: int, state: np.ndarray) -> bytes:
+    return _pack(
+        {"kind": "state", "k": k, "sender": WORLD, "robot": robot, "state": pack_array(state)}
+    )
+
+
+def decode_state(payload: Payload, *, robot: int, limits: Limits, step: int) -> StateMessage:
+    """The state on robot `robot`'s key, which must be for `step` (0..K; K ends the run)."""
+    msg = _open(payload, "state", ("k", "sender", "robot", "state"), limits.max_bytes("state"))
+    _sender(msg, WORLD)
+    if _int(msg, "robot", 0, limits.robots - 1) != robot:
+        raise WireError(f"robot {msg['robot']} on the key of robot {robot}")
+    k = _step(msg, limits.steps, step)
+    state = unpack_array(msg["state"], "state", "<f8", (3,))
+    _finite(state, "state")
+    if np.abs(state[:2]).max() > MAX_POSITION_M or abs(state[2]) > MAX_POSITION_M:
+        raise WireError(f"state: out of bounds, got {state.tolist()}")
+    return StateMessage(k, robot, state)
+
+
+def encode_best(k: int, number: int, robot: int, plan: np.ndarray) -> bytes:
+    return _pack({"kind": "best", "k": k, "l": number, "sender": robot, "plan": pack_array(plan)})
+
+
+def decode_best(
+    payload: Payload, *, robot: int, limits: Limits, step: int, numbers: range
+) -> BestMessage:
+    """A best on robot `robot`'s key, for `step` and an exchange number in `numbers`."""
+    msg = _open(payload, "best", ("k", "l", "sender", "plan"), limits.max_bytes("best"))
+    _sender(msg, robot)
+    k = _step(msg, limits.steps - 1, step)
+    number = _int(msg, "l", 0, limits.generations)
+    if number not in numbers:
+        when = "stale" if number < numbers.start else "ahead"
+        raise WireError(
+            f"{when}: exchange number {number}, expected {numbers.start}..{numbers.stop - 1}"
+        )
+    plan = unpack_array(msg["plan"], "plan", "<f8", (limits.horizon_steps, 2))
+    _check_plan(plan, limits, "plan")
+    return BestMessage(k, number, robot, plan)
+
+
+_REPORT_FIELDS = (
+    "k",
+    "sender",
+    "input",
+    "plan",
+    "repaired",
+    "terminal_residual",
+    "opening_residual",
+    "generations",
+    "cost",
+    "cost_history",
+    "compute_s",
+    "deadline_met",
+    "stale_bests",
+    "dropped_messages",
+)
+
+
+def encode_report(report: StepReport) -> bytes:
+    return _pack(
+        {
+            "kind": "report",
+            "k": report.k,
+            "sender": report.robot,
+            "input": pack_array(report.input),
+            "plan": pack_array(report.plan),
+            "repaired": bool(report.repaired),
+            "terminal_residual": float(report.terminal_residual),
+            "opening_residual": float(report.opening_residual),
+            "generations": int(report.generations),
+            "cost": float(report.cost),
+            "cost_history": pack_array(report.cost_history),
+            "compute_s": float(report.compute_s),
+            "deadline_met": bool(report.deadline_met),
+            "stale_bests": int(report.stale_bests),
+            "dropped_messages": int(report.dropped_messages),
+        }
+    )
+
+
+def decode_report(payload: Payload, *, robot: int, limits: Limits, step: int) -> StepReport:
+    """The report on robot `robot`'s input key, which must be for `step`."""
+    msg = _open(payload, "report", _REPORT_FIELDS, limits.max_bytes("report"))
+    _sender(msg, robot)
+    k = _step(msg, limits.steps - 1, step)
+    applied = unpack_array(msg["input"], "input", "<f8", (2,))
+    _check_plan(applied, limits, "input")
+    plan = unpack_array(msg["plan"], "plan", "<f8", (limits.horizon_steps, 2))
+    _check_plan(plan, limits, "plan")
+    history = unpack_array(msg["cost_history"], "cost_history", "<f8", (None,), MAX_HISTORY)
+    if (history[~np.isnan(history)] < 0).any():  # NaN marks generations not run
+        raise WireError("cost_history: costs must be >= 0 (or NaN past the last generation)")
+    return StepReport(
+        k=k,
+        robot=robot,
+        input=applied,
+        plan=plan,
+        repaired=_bool(msg, "repaired"),
+        terminal_residual=_float(msg, "terminal_residual", 0.0),
+        opening_residual=_float(msg, "opening_residual", 0.0),
+        generations=_int(msg, "generations", 0, max(limits.generations, MAX_HISTORY)),
+        cost=_float(msg, "cost", 0.0, allow_inf=True),
+        cost_history=history,
+        compute_s=_float(msg, "compute_s", 0.0),
+        deadline_met=_bool(msg, "deadline_met"),
+        stale_bests=_int(msg, "stale_bests", 0, 1 << 40),
+        dropped_messages=_int(msg, "dropped_messages", 0, 1 << 62),
+    )
+
+
+_TELEMETRY_ARRAYS: dict[str, str] = {
+    "states": "<f8",
+    "inputs": "<f8",
+    "plans": "<f8",
+    "repaired": "|b1",
+    "terminal_residual": "<f8",
+    "opening_residual": "<f8",
+    "generations": "<i8",
+    "cost_history": "<f8",
+    "deadline_met": "|b1",
+    "input_missing": "|b1",
+    "stale_bests": "<i8",
+    "compute_s": "<f8",
+}
+
+
+def encode_telemetry(telemetry: StepTelemetry) -> bytes:
+    """One step's telemetry; arrays keep their dtypes (bool, int64, float64)."""
+    msg: dict[str, Any] = {
+        "kind": "telemetry",
+        "k": int(telemetry.k),
+        "sender": WORLD,
+        "t_s": float(telemetry.t_s),
+    }
+    for name, dtype in _TELEMETRY_ARRAYS.items():
+        msg[name] = pack_array(np.asarray(getattr(telemetry, name), dtype=dtype))
+    return _pack(msg)
+
+
+def decode_telemetry(
+    payload: Payload, *, limits: Limits | None = None, max_bytes: int = 16 << 20
+) -> StepTelemetry:
+    """A StepTelemetry, its shapes consistent (M robots, horizon N, L generations).
+
+    With limits (from the run's scenario, e.g. fetched from the world's queryable) the shapes
+    and bounds are the run's own; without, any consistent M, N, L under max_bytes is accepted.
+    """
+    cap = limits.max_bytes("telemetry") if limits is not None else max_bytes
+    msg = _open(payload, "telemetry", ("k", "sender", "t_s", *_TELEMETRY_ARRAYS), cap)
+    _sender(msg, WORLD)
+    k = _int(msg, "k", 0, limits.steps - 1 if limits is not None else 1 << 40)
+    t_s = _float(msg, "t_s", 0.0)
+    if limits is not None:
+        m, n, gens = limits.robots, limits.horizon_steps, limits.generations
+    else:
+        m, n, gens = _dims(msg)
+    shapes: dict[str, tuple[int, ...]] = {
+        "states": (m, 3),
+        "inputs": (m, 2),
+        "plans": (m, n, 2),
+        "cost_history": (m, gens),
+    }
+    arrays = {
+        name: unpack_array(msg[name], name, dtype, shapes.get(name, (m,)))
+        for name, dtype in _TELEMETRY_ARRAYS.items()
+    }
+    for name in ("states", "terminal_residual", "opening_residual", "compute_s"):
+        _finite(arrays[name], name)
+    if limits is not None:
+        _check_plan(arrays["inputs"], limits, "inputs")
+        _check_plan(arrays["plans"], limits, "plans")
+    else:
+        _finite(arrays["inputs"], "inputs")
+        _finite(arrays["plans"], "plans")
+    return StepTelemetry(k=k, t_s=t_s, **arrays)
+
+
+def encode_scenario(scenario: Scenario, run_id: str) -> bytes:
+    """The queryable's reply: the resolved scenario as JSON."""
+    return _pack(
+        {"kind": "scenario", "sender": WORLD, "run_id": run_id, "scenario": scenario.to_json()}
+    )
+
+
+def decode_scenario(payload: Payload, *, run_id: str) -> Scenario:
+    msg = _open(payload, "scenario", ("sender", "run_id", "scenario"), MAX_SCENARIO_BYTES)
+    _sender(msg, WORLD)
+    if msg["run_id"] != run_id:
+        raise WireError(f"run_id: expected {run_id!r}, got {msg['run_id']!r}")
+    if not isinstance(msg["scenario"], str):
+        raise WireError("scenario: must be a JSON string")
+    try:
+        return scenario_from_json(msg["scenario"])
+    except (ScenarioError, ValueError) as exc:
+        raise WireError(f"scenario: {exc}") from None
+
+
+# ---------------------------------------------------------------------------------------------
+# Arrays
+
+
+_DTYPES = {"<f8": np.dtype("<f8"), "<i8": np.dtype("<i8"), "|b1": np.dtype("|b1")}
+
+
+def pack_array(values: np.ndarray) -> dict[str, Any]:
+    """{dtype, shape, data} of a float64, int64 or bool array, little-endian, C order."""
+    array = np.asarray(values)
+    array = np.ascontiguousarray(array, dtype=array.dtype.newbyteorder("<"))
+    if array.dtype.str not in _DTYPES:
+        raise TypeError(f"no wire encoding for dtype {array.dtype}")  # a bug, not user input
+    return {"dtype": array.dtype.str, "shape": list(array.shape), "data": array.tobytes()}
+
+
+def unpack_array(
+    value: Any,
+    name: str,
+    dtype: str,
+    shape: tuple[int | None, ...],
+    max_length: int = 0,
+) -> np.ndarray:
+    """The array in `value`, which must have exactly this dtype and shape (None: any length up
+    to max_length). Returns a writable copy that owns its memory."""
+    if not isinstance(value, dict) or set(value) != {"dtype", "shape", "data"}:
+        raise WireError(f"{name}: must be an array map {{dtype, shape, data}}")
+    if value["dtype"] != dtype:
+        raise WireError(f"{name}: dtype must be {dtype!r}, got {value['dtype']!r}")
+    got = value["shape"]
+    if not isinstance(got, list) or not all(type(d) is int for d in got):
+        raise WireError(f"{name}: shape must be a list of integers, got {got!r}")
+    if len(got) != len(shape) or any(
+        (want is None and not 0 <= have <= max_length) or (want is not None and have != want)
+        for have, want in zip(got, shape, strict=True)
+    ):
+        raise WireError(f"{name}: shape must be {list(shape)}, got {got!r}")
+    data = value["data"]
+    if not isinstance(data, bytes):
+        raise WireError(f"{name}: data must be bytes")
+    dt = _DTYPES[dtype]
+    if len(data) != math.prod(got) * dt.itemsize:
+        raise WireError(f"{name}: {len(data)} bytes do not fill shape {got}")
+    array = np.frombuffer(data, dtype=dt).reshape(got).copy()
+    if dtype == "|b1" and not set(data) <= {0, 1}:
+        raise WireError(f"{name}: booleans must be bytes 0 or 1")
+    return array
+
+
+# ---------------------------------------------------------------------------------------------
+# Decoding helpers
+
+
+def _pack(fields: dict[str, Any]) -> bytes:
+    return msgpack.packb({"v": SCHEMA_VERSION, **fields}, use_bin_type=True)
+
+
+def _refuse_ext(code: int, data: bytes) -> Any:
+    raise WireError(f"msgpack extension type {code} is not part of the schema")
+
+
+def _open(payload: Payload, kind: str, fields: Sequence[str], max_bytes: int) -> dict[str, Any]:
+    """The map of a payload of `kind` with exactly `fields` (plus v and kind)."""
+    size = len(payload)
+    if size > max_bytes:
+        raise WireError(f"payload of {size} bytes exceeds the {max_bytes}-byte cap of a {kind}")
+    data = payload if isinstance(payload, bytes) else _to_bytes(payload)
+    try:
+        msg = msgpack.unpackb(data, raw=False, strict_map_key=True, ext_hook=_refuse_ext)
+    except WireError:
+        raise
+    except Exception as exc:  # msgpack raises half a dozen types for malformed input
+        raise WireError(f"not msgpack ({type(exc).__name__})") from None
+    if not isinstance(msg, dict):
+        raise WireError(f"must be a map, got {type(msg).__name__}")
+    version = msg.get("v")
+    if type(version) is not int or version != SCHEMA_VERSION:
+        raise WireError(f"schema version {version!r}, expected {SCHEMA_VERSION}")
+    if msg.get("kind") != kind:
+        raise WireError(f"kind {msg.get('kind')!r} on a {kind} key")
+    expected = {"v", "kind", *fields}
+    if set(msg) != expected:
+        missing, extra = sorted(expected - set(msg)), sorted(set(msg) - expected)
+        raise WireError(f"{kind}: missing fields {missing}, unknown fields {extra}")
+    return msg
+
+
+def _to_bytes(payload: Any) -> bytes:
+    to_bytes: Callable[[], bytes] | None = getattr(payload, "to_bytes", None)
+    if to_bytes is not None:
+        return to_bytes()
+    if isinstance(payload, (bytearray, memoryview)):
+        return bytes(payload)
+    raise WireError(f"payload must be bytes, got {type(payload).__name__}")
+
+
+def _sender(msg: dict[str, Any], expected: int | str) -> None:
+    sender = msg["sender"]
+    if type(sender) is not type(expected) or sender != expected:
+        raise WireError(f"sender {sender!r} on the key of {expected!r}")
+
+
+def _int(msg: dict[str, Any], key: str, lo: int, hi: int) -> int:
+    value = msg[key]
+    if type(value) is not int:
+        raise WireError(f"{key}: must be an integer, got {type(value).__name__}")
+    if not lo <= value <= hi:
+        raise WireError(f"{key}: must be in [{lo}, {hi}], got {value}")
+    return value
+
+
+def _float(msg: dict[str, Any], key: str, lo: float, *, allow_inf: bool = False) -> float:
+    value = msg[key]
+    if type(value) is not float:
+        raise WireError(f"{key}: must be a float, got {type(value).__name__}")
+    if math.isnan(value) or (math.isinf(value) and not allow_inf) or value < lo:
+        raise WireError(f"{key}: must be {'' if allow_inf else 'finite and '}>= {lo}, got {value}")
+    return value
+
+
+def _bool(msg: dict[str, Any], key: str) -> bool:
+    value = msg[key]
+    if type(value) is not bool:
+        raise WireError(f"{key}: must be true or false, got {type(value).__name__}")
+    return value
+
+
+def _step(msg: dict[str, Any], last: int, expected: int) -> int:
+    k = _int(msg, "k", 0, last)
+    if k != expected:
+        raise WireError(f"{'stale' if k < expected else 'ahead'}: step {k}, expected {expected}")
+    return k
+
+
+def _finite(values: np.ndarray, name: str) -> None:
+    if not np.isfinite(values).all():
+        raise WireError(f"{name}: must be finite")
+
+
+def _check_plan(plan: np.ndarray, limits: Limits, name: str) -> None:
+    """[v, omega] entries (..., 2) inside [0, V_max] x [-Omega_max, Omega_max]."""
+    _finite(plan, name)
+    tol = BOUND_TOLERANCE
+    v, omega = plan[..., 0], plan[..., 1]
+    if (v < -tol).any() or (v > limits.v_max_mps + tol).any():
+        raise WireError(f"{name}: speed outside [0, {limits.v_max_mps}]")
+    if (np.abs(omega) > limits.omega_max_radps + tol).any():
+        raise WireError(f"{name}: turn rate outside +-{limits.omega_max_radps}")
+
+
+def _dims(msg: dict[str, Any]) -> tuple[int, int, int]:
+    """M, N, L of a telemetry map, read from its array shapes before they are checked."""
+    try:
+        m = msg["states"]["shape"][0]
+        n = msg["plans"]["shape"][1]
+        gens = msg["cost_history"]["shape"][1]
+    except (TypeError, KeyError, IndexError):
+        raise WireError("telemetry: array shapes missing") from None
+    if not all(type(d) is int and d >= 0 for d in (m, n, gens)):
+        raise WireError("telemetry: array shapes must be integers")
+    return m, n, gens
+
+
+# ---------------------------------------------------------------------------------------------
+# Dropping bad payloads
+
+
+class DropCounter:
+    """Bad payloads one process dropped: counted per source, each source logged once."""
+
+    def __init__(self, logger: logging.Logger) -> None:
+        self.logger = logger
+        self.total = 0
+        self.by_source: dict[str, int] = {}
+
+    def drop(self, source: str, error: WireError) -> None:
+        self.total += 1
+        seen = self.by_source.get(source, 0)
+        self.by_source[source] = seen + 1
+        if seen == 0:
+            self.logger.warning(
+                "dropped a bad payload on %s: %s (further ones from it counted silently)",
+                source,
+                error,
+            )
+
+    def summary(self) -> str:
+        parts = ", ".join(f"{source}: {n}" for source, n in sorted(self.by_source.items()))
+        return f"dropped {self.total} bad payloads ({parts or 'none'})"
