@@ -454,7 +454,8 @@ def test_sigterm_to_the_logger_closes_the_recording(tmp_path: Path, tiny_record:
     for k in range(4):
         write_frame(proc.stdin, encode_telemetry(telemetry_from_record(tiny_record, k)))
     proc.stdin.flush()
-    time.sleep(2.0)  # the child reads what is in the pipe; a signal then ends it at once
+    assert proc.stderr.readline().startswith(b"viz: recording t: logging to file")
+    time.sleep(1.0)  # it has the scenario; the steps behind it are read in milliseconds
     proc.send_signal(signal.SIGTERM)
     assert proc.wait(timeout=30) == 130
     verify(out)

@@ -6,6 +6,8 @@ sequence timeline `step` (k). Wall-clock `log_time` is switched off.
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import rerun as rr
 
@@ -20,6 +22,9 @@ APPLICATION_ID = "ccmpc"
 TIMELINE_S = "sim_time"
 TIMELINE_STEP = "step"
 FILE_FLUSH_TICK_S = 1.0
+# Rows are buffered and sent as columns (one send_columns call per entity) at most this long
+# after they are logged: a viewer sees a step within it, and a fast replay sends few calls.
+SEND_INTERVAL_S = 0.25
 
 # Entity paths: the world view lives under WORLD, time series under PLOTS.
 WORLD = "world"
@@ -82,6 +87,9 @@ class RunLogger:
 
     Call log_static once, then log_step for each step in order (steps may be missing). After
     the last step the logger adds the true states at t_K, from the plant and the last inputs.
+    Styles (colours, sizes, labels, draw order) are static components, logged once; each step
+    logs geometry and values only. (A static component shadows a temporal one of the same
+    entity, so no component is logged both ways.)
     """
 
     def __init__(self, stream: rr.RecordingStream, scenario: Scenario) -> None:
@@ -89,61 +97,91 @@ class RunLogger:
         self.scenario = scenario
         self.count = scenario.robot_count
         self._colors = style.robot_colors(self.count)
-        self._plan_colors = [style.lighter(c) for c in self._colors]
         self._edges = graph_edges(scenario)
         self._leaders = np.array(scenario.leaders, dtype=np.intp)
         self._previous_xy_m: np.ndarray | None = None
         self._deadline_misses = np.zeros(self.count)
         self._inputs_missing = np.zeros(self.count)
+        self._rows: dict[str, _Rows] = {}
+        self._sent_at = time.monotonic()
+        self.send_interval_s = SEND_INTERVAL_S
 
     # ---------------------------------------------------------------------------------------
     def log_static(self) -> None:
-        """The reference path, the series' names and colours, and the text panel: once."""
+        """Frames, the reference path, every entity's style, the series' names, the text panel."""
         log = self.stream.log
+        colors = self._colors
+        labels = robot_labels(self.count)
         names = [f"robot {j}" for j in range(self.count)]
         # Rerun's 2-D views draw y downwards (image convention, rerun issue #1387); the world
         # frame has y up, so the screen sees it through a mirror.
-        log(WORLD, rr.Transform3D(scale=[1.0, -1.0, 1.0]), static=True)
-        log(CONVERGENCE, rr.Transform3D(scale=[1.0, -1.0, 1.0]), static=True)
-        log(FORMATION_SCREEN, rr.Transform3D(scale=[1.0, -1.0, 1.0]), static=True)
-        self._log_chart_axes()
+        for mirrored in (WORLD, CONVERGENCE, FORMATION_SCREEN):
+            log(mirrored, rr.Transform3D(scale=[1.0, -1.0, 1.0]), static=True)
         log(
             REFERENCE_PATH,
             rr.LineStrips2D(
                 [reference_path(self.scenario)],
                 radii=style.PATH_RADIUS_M,
                 colors=[(*style.REFERENCE_RGB, 110)],
-                labels=["reference path"],
-                show_labels=False,
                 draw_order=1.0,
             ),
             static=True,
         )
-        log(
-            ERROR_FORMATION,
-            rr.SeriesLines(colors=[style.ERROR_RGB], names=["e(t)"], widths=[2.0]),
-            static=True,
-        )
-        log(ERROR_ROBOT, rr.SeriesLines(colors=self._colors, names=names), static=True)
-        log(
-            RESIDUAL_BEFORE,
-            rr.SeriesLines(colors=self._colors, names=[f"{n} before" for n in names]),
-            static=True,
-        )
-        log(
-            RESIDUAL_AFTER,
-            rr.SeriesPoints(
-                colors=self._colors,
+        styles: dict[str, object] = {
+            ROBOT_POSE: rr.Points2D.from_fields(
+                radii=style.ROBOT_RADIUS_M, colors=colors, labels=labels, draw_order=30.0
+            ),
+            ROBOT_HEADING: rr.Arrows2D.from_fields(radii=0.014, colors=colors, draw_order=29.0),
+            ROBOT_DESIRED: rr.Boxes2D.from_fields(
+                half_sizes=[[style.DESIRED_HALF_SIZE_M] * 2] * self.count,
+                colors=colors,
+                radii=0.01,
+                draw_order=20.0,
+            ),
+            ROBOT_TO_DESIRED: rr.LineStrips2D.from_fields(
+                radii=0.006, colors=colors, draw_order=15.0
+            ),
+            ROBOT_PLAN: rr.LineStrips2D.from_fields(
+                radii=style.PLAN_RADIUS_M,
+                colors=[style.lighter(c) for c in colors],
+                draw_order=10.0,
+            ),
+            ROBOT_TRAIL: rr.LineStrips2D.from_fields(
+                radii=style.TRAIL_RADIUS_M, colors=colors, draw_order=8.0
+            ),
+            FORMATION_CENTRE: rr.Points2D.from_fields(
+                radii=style.CENTRE_RADIUS_M, colors=[style.CENTRE_RGB], draw_order=25.0
+            ),
+            GRAPH_EDGES: rr.LineStrips2D.from_fields(
+                radii=style.GRAPH_RADIUS_M, colors=[style.GRAPH_RGBA], draw_order=5.0
+            ),
+            LEADER_LINKS: rr.LineStrips2D.from_fields(
+                radii=style.GRAPH_RADIUS_M, colors=[style.LEADER_LINK_RGBA], draw_order=5.0
+            ),
+            REFERENCE_POINT: rr.Points2D.from_fields(
+                radii=style.REFERENCE_RADIUS_M, colors=[style.REFERENCE_RGB], draw_order=26.0
+            ),
+            REFERENCE_HEADING: rr.Arrows2D.from_fields(
+                radii=0.012, colors=[style.REFERENCE_RGB], draw_order=26.0
+            ),
+            CONVERGENCE_CURVES: rr.LineStrips2D.from_fields(radii=0.012, colors=colors),
+            ERROR_FORMATION: rr.SeriesLines(colors=[style.ERROR_RGB], names=["e(t)"], widths=[2.0]),
+            ERROR_ROBOT: rr.SeriesLines(colors=colors, names=names),
+            RESIDUAL_BEFORE: rr.SeriesLines(colors=colors, names=[f"{n} before" for n in names]),
+            RESIDUAL_AFTER: rr.SeriesPoints(
+                colors=colors,
                 names=[f"{n} after" for n in names],
                 markers=["cross"] * self.count,
                 marker_sizes=[3.0] * self.count,
             ),
-            static=True,
-        )
-        log(GENERATIONS, rr.SeriesLines(colors=self._colors, names=names), static=True)
-        log(DEADLINE_MISSES, rr.SeriesLines(colors=self._colors, names=names), static=True)
-        log(INPUTS_MISSING, rr.SeriesLines(colors=self._colors, names=names), static=True)
-        log(BEST_COST, rr.SeriesLines(colors=self._colors, names=names), static=True)
+            GENERATIONS: rr.SeriesLines(colors=colors, names=names),
+            DEADLINE_MISSES: rr.SeriesLines(colors=colors, names=names),
+            INPUTS_MISSING: rr.SeriesLines(colors=colors, names=names),
+            BEST_COST: rr.SeriesLines(colors=colors, names=names),
+        }
+        for path, archetype in styles.items():
+            log(path, archetype, static=True)  # type: ignore[arg-type]
+        self._log_chart_axes()
         log(
             ABOUT,
             rr.TextDocument(about_markdown(self.scenario), media_type="text/markdown"),
@@ -154,86 +192,72 @@ class RunLogger:
     def log_step(self, telemetry: StepTelemetry) -> None:
         """Step k at t_k: the world view, the time series and the generation-by-generation costs."""
         scene = step_scene(self.scenario, telemetry)
-        self._set_time(scene.k, scene.t_s)
-        self._log_world(scene.states, scene.reference)
-        log = self.stream.log
-        colors = self._colors
-        labels = robot_labels(self.count)
+        k, t_s = scene.k, scene.t_s
+        add = self._add
+        self._log_world(k, t_s, scene.states, scene.reference)
         xy = scene.states[:, :2]
-        log(
-            ROBOT_DESIRED,
-            rr.Boxes2D(
-                centers=scene.desired_xy_m,
-                half_sizes=[[style.DESIRED_HALF_SIZE_M] * 2] * self.count,
-                colors=colors,
-                radii=0.01,
-                draw_order=20.0,
-            ),
-        )
-        log(
+        add(ROBOT_DESIRED, rr.Boxes2D, k, t_s, centers=scene.desired_xy_m)
+        add(
             ROBOT_TO_DESIRED,
-            rr.LineStrips2D(
-                np.stack([xy, scene.desired_xy_m], axis=1),
-                radii=0.006,
-                colors=colors,
-                draw_order=15.0,
-            ),
+            rr.LineStrips2D,
+            k,
+            t_s,
+            strips=list(np.stack([xy, scene.desired_xy_m], axis=1)),
         )
-        log(
-            ROBOT_PLAN,
-            rr.LineStrips2D(
-                scene.predicted[..., :2],
-                radii=style.PLAN_RADIUS_M,
-                colors=self._plan_colors,
-                labels=labels,
-                show_labels=False,
-                draw_order=10.0,
-            ),
-        )
-        log(
-            GRAPH_EDGES,
-            rr.LineStrips2D(
-                xy[self._edges],
-                radii=style.GRAPH_RADIUS_M,
-                colors=[style.GRAPH_RGBA],
-                draw_order=5.0,
-            ),
-        )
-        ref_xy = scene.reference[:2]
-        log(
+        add(ROBOT_PLAN, rr.LineStrips2D, k, t_s, strips=list(scene.predicted[..., :2]))
+        if len(self._edges):
+            add(GRAPH_EDGES, rr.LineStrips2D, k, t_s, strips=list(xy[self._edges]))
+        ref_xy = np.broadcast_to(scene.reference[:2], (len(self._leaders), 2))
+        add(
             LEADER_LINKS,
-            rr.LineStrips2D(
-                [[xy[j], ref_xy] for j in self._leaders],
-                radii=style.GRAPH_RADIUS_M,
-                colors=[style.LEADER_LINK_RGBA],
-                draw_order=5.0,
-            ),
+            rr.LineStrips2D,
+            k,
+            t_s,
+            strips=list(np.stack([xy[self._leaders], ref_xy], axis=1)),
         )
-        log(ERROR_FORMATION, rr.Scalars([scene.error]))
-        log(ERROR_ROBOT, rr.Scalars(scene.error_robot_q))
-        log(RESIDUAL_BEFORE, rr.Scalars(np.asarray(telemetry.opening_residual, dtype=float)))
-        log(RESIDUAL_AFTER, rr.Scalars(np.asarray(telemetry.terminal_residual, dtype=float)))
-        log(GENERATIONS, rr.Scalars(np.asarray(telemetry.generations, dtype=float)))
+        add(ERROR_FORMATION, rr.Scalars, k, t_s, scalars=[scene.error])
+        add(ERROR_ROBOT, rr.Scalars, k, t_s, scalars=scene.error_robot_q)
+        add(
+            RESIDUAL_BEFORE,
+            rr.Scalars,
+            k,
+            t_s,
+            scalars=np.asarray(telemetry.opening_residual, dtype=float),
+        )
+        add(
+            RESIDUAL_AFTER,
+            rr.Scalars,
+            k,
+            t_s,
+            scalars=np.asarray(telemetry.terminal_residual, dtype=float),
+        )
+        add(GENERATIONS, rr.Scalars, k, t_s, scalars=np.asarray(telemetry.generations, dtype=float))
         self._deadline_misses += ~np.asarray(telemetry.deadline_met, dtype=bool)
         self._inputs_missing += np.asarray(telemetry.input_missing, dtype=bool)
-        log(DEADLINE_MISSES, rr.Scalars(self._deadline_misses))
-        log(INPUTS_MISSING, rr.Scalars(self._inputs_missing))
+        add(DEADLINE_MISSES, rr.Scalars, k, t_s, scalars=self._deadline_misses.copy())
+        add(INPUTS_MISSING, rr.Scalars, k, t_s, scalars=self._inputs_missing.copy())
         history = np.asarray(telemetry.cost_history, dtype=float)
-        log(BEST_COST, rr.Scalars(last_finite(history)))
-        log(
-            CONVERGENCE_CURVES,
-            rr.LineStrips2D(
-                convergence_curves(history),
-                radii=0.012,
-                colors=colors,
-                labels=labels,
-                show_labels=False,
-            ),
-        )
+        add(BEST_COST, rr.Scalars, k, t_s, scalars=last_finite(history))
+        add(CONVERGENCE_CURVES, rr.LineStrips2D, k, t_s, strips=convergence_curves(history))
         last = self.scenario.step_count - 1
-        if scene.k == last:
+        if k == last:
             after = advance_plant(self.scenario, scene.states, np.asarray(telemetry.inputs))
             self.log_final_states(last + 1, (last + 1) * self.scenario.run.dt_s, after)
+        if time.monotonic() - self._sent_at >= self.send_interval_s:
+            self.flush()
+
+    def flush(self) -> None:
+        """Send the buffered rows: one send_columns call per entity."""
+        for rows in self._rows.values():
+            rows.send(self.stream)
+        self._rows.clear()
+        self._sent_at = time.monotonic()
+
+    def _add(self, path: str, archetype: type, k: int, t_s: float, **fields: object) -> None:
+        rows = self._rows.get(path)
+        if rows is None:
+            rows = self._rows[path] = _Rows(path, archetype)
+        rows.add(k, t_s, fields)
 
     def _log_chart_axes(self) -> None:
         generations = self.scenario.ccpso.generations
@@ -265,83 +289,71 @@ class RunLogger:
 
     def log_final_states(self, k: int, t_s: float, states: np.ndarray) -> None:
         """The true states at t_K, after the last control step: pose, heading and trail only."""
-        self._set_time(k, t_s)
         reference = self.scenario.reference.sample(np.array([t_s]))[0]
-        self._log_world(np.asarray(states, dtype=float), reference)
+        self._log_world(k, t_s, np.asarray(states, dtype=float), reference)
+        self.flush()
 
     # ---------------------------------------------------------------------------------------
-    def _set_time(self, k: int, t_s: float) -> None:
-        self.stream.set_time(TIMELINE_STEP, sequence=k)
-        self.stream.set_time(TIMELINE_S, duration=t_s)
-
-    def _log_world(self, states: np.ndarray, reference: np.ndarray) -> None:
-        log = self.stream.log
+    def _log_world(self, k: int, t_s: float, states: np.ndarray, reference: np.ndarray) -> None:
+        add = self._add
         xy = states[:, :2]
         heading = np.stack([np.cos(states[:, 2]), np.sin(states[:, 2])], axis=-1)
-        log(
-            ROBOT_POSE,
-            rr.Points2D(
-                xy,
-                radii=style.ROBOT_RADIUS_M,
-                colors=self._colors,
-                labels=robot_labels(self.count),
-                draw_order=30.0,
-            ),
-        )
-        log(
-            ROBOT_HEADING,
-            rr.Arrows2D(
-                origins=xy,
-                vectors=style.HEADING_LENGTH_M * heading,
-                radii=0.014,
-                colors=self._colors,
-                draw_order=29.0,
-            ),
+        add(ROBOT_POSE, rr.Points2D, k, t_s, positions=xy)
+        add(
+            ROBOT_HEADING, rr.Arrows2D, k, t_s, origins=xy, vectors=style.HEADING_LENGTH_M * heading
         )
         if self._previous_xy_m is not None:
-            # One segment per robot per step; the view shows all of them up to the cursor.
-            log(
+            # One segment per robot per step; the views show them over a time range.
+            add(
                 ROBOT_TRAIL,
-                rr.LineStrips2D(
-                    np.stack([self._previous_xy_m, xy], axis=1),
-                    radii=style.TRAIL_RADIUS_M,
-                    colors=self._colors,
-                    draw_order=8.0,
-                ),
+                rr.LineStrips2D,
+                k,
+                t_s,
+                strips=list(np.stack([self._previous_xy_m, xy], axis=1)),
             )
         self._previous_xy_m = xy.copy()
         centre = xy.mean(axis=0)
-        log(FORMATION_FRAME, rr.Transform3D(translation=[*centre, 0.0]))
-        log(
-            FORMATION_CENTRE,
-            rr.Points2D(
-                [centre],
-                radii=style.CENTRE_RADIUS_M,
-                colors=[style.CENTRE_RGB],
-                draw_order=25.0,
-            ),
+        add(FORMATION_FRAME, rr.Transform3D, k, t_s, translation=[[*centre, 0.0]])
+        add(FORMATION_CENTRE, rr.Points2D, k, t_s, positions=[centre])
+        ref_heading = style.HEADING_LENGTH_M * np.array(
+            [np.cos(reference[2]), np.sin(reference[2])]
         )
-        ref_heading = np.array([np.cos(reference[2]), np.sin(reference[2])])
-        log(
-            REFERENCE_POINT,
-            rr.Points2D(
-                [reference[:2]],
-                radii=style.REFERENCE_RADIUS_M,
-                colors=[style.REFERENCE_RGB],
-                labels=["X_r"],
-                show_labels=False,
-                draw_order=26.0,
-            ),
-        )
-        log(
-            REFERENCE_HEADING,
-            rr.Arrows2D(
-                origins=[reference[:2]],
-                vectors=[style.HEADING_LENGTH_M * ref_heading],
-                radii=0.012,
-                colors=[style.REFERENCE_RGB],
-                draw_order=26.0,
-            ),
+        add(REFERENCE_POINT, rr.Points2D, k, t_s, positions=[reference[:2]])
+        add(REFERENCE_HEADING, rr.Arrows2D, k, t_s, origins=[reference[:2]], vectors=[ref_heading])
+
+
+class _Rows:
+    """Rows of one entity not sent yet; every field of a row is a batch of the same length."""
+
+    def __init__(self, path: str, archetype: type) -> None:
+        self.path = path
+        self.archetype = archetype
+        self.steps: list[int] = []
+        self.times_s: list[float] = []
+        self.lengths: list[int] = []
+        self.fields: dict[str, list[object]] = {}
+
+    def add(self, k: int, t_s: float, fields: dict[str, object]) -> None:
+        self.steps.append(k)
+        self.times_s.append(t_s)
+        for name, batch in fields.items():
+            self.fields.setdefault(name, []).append(batch)
+        self.lengths.append(len(next(iter(fields.values()))))  # type: ignore[arg-type]
+
+    def send(self, stream: rr.RecordingStream) -> None:
+        columns: dict[str, object] = {}
+        for name, batches in self.fields.items():
+            if name == "strips":  # ragged: a list of (P, 2) polylines per row
+                columns[name] = [strip for batch in batches for strip in batch]  # type: ignore[attr-defined]
+            else:
+                columns[name] = np.concatenate([np.asarray(b, dtype=float) for b in batches])
+        stream.send_columns(
+            self.path,
+            indexes=[
+                rr.TimeColumn(TIMELINE_STEP, sequence=self.steps),
+                rr.TimeColumn(TIMELINE_S, duration=self.times_s),
+            ],
+            columns=self.archetype.columns(**columns).partition(self.lengths),  # type: ignore[attr-defined]
         )
 
 
@@ -397,3 +409,4 @@ def log_record(stream: rr.RecordingStream, record: RunRecord) -> None:
     logger.log_static()
     for k in range(len(record.inputs)):
         logger.log_step(telemetry_from_record(record, k))
+    logger.flush()

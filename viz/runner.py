@@ -72,9 +72,12 @@ class Session:
         from viz.sinks import Pipeline, sinks_for  # the Rerun SDK only once the options are good
 
         self.options = options
-        self.pipeline = Pipeline(scenario, sinks_for(options, scenario), recording_id)
+        sinks = sinks_for(options, scenario)
+        self.pipeline = Pipeline(scenario, sinks, recording_id)
         self.scenario = scenario
         self.bad = 0
+        names = ", ".join(s.name for s in sinks)
+        print(f"viz: recording {recording_id}: logging to {names}", file=sys.stderr, flush=True)
 
     def submit(self, telemetry: StepTelemetry) -> None:
         try:

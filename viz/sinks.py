@@ -97,10 +97,18 @@ class SinkWorker:
             self.sink.connect(stream)
             logger = RunLogger(stream, self.scenario)
             logger.log_static()
-            while (item := self._queue.get()) is not _END:
+            while True:
+                try:
+                    item = self._queue.get(timeout=logger.send_interval_s)
+                except queue.Empty:
+                    logger.flush()  # no new step for a while: send what is buffered
+                    continue
+                if item is _END:
+                    break
                 assert isinstance(item, StepTelemetry)  # only submit() puts, and only these
                 logger.log_step(item)
                 stats.logged += 1
+            logger.flush()
         except Exception as exc:  # a sink that fails is reported once; the others go on
             stats.error = f"{type(exc).__name__}: {exc}"
             log.error("sink %s failed: %s", self.sink.name, stats.error)
