@@ -471,7 +471,7 @@ def test_distributed_run_is_recorded_and_a_killed_viewer_changes_nothing(tmp_pat
     at step 2. The record equals the in-process run's, the file holds every step."""
     import zenoh
 
-    from viz.zenoh_source import viz_token_key
+    from viz.options import viz_token_key
     from world.runtime import session_config
     from world.wire import KeySpace, decode_telemetry
 

@@ -11,6 +11,10 @@ import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from world.wire import KeySpace
 
 DEFAULT_RECORDING = Path("formation.rrd")
 DEFAULT_GRPC_PORT = 9876
@@ -158,3 +162,12 @@ def logger_argv(
     if recording_id is not None:
         argv += ["--recording-id", recording_id]
     return argv + options.argv()
+
+
+def viz_token_key(keys: KeySpace) -> str:
+    """The logger's liveliness token, declared once it is subscribed to the run's telemetry.
+
+    A launcher that waits for it (briefly: the logger must never hold up a run) before it
+    starts the agents loses no step. (Presence.parse_presence ignores it.)
+    """
+    return f"{keys.root}/alive/viz"

@@ -14,17 +14,18 @@ import rerun as rr
 from viz import style
 from viz.scene import graph_edges, reference_path, step_scene
 from world.plant import advance_plant
-from world.record import RunRecord
 from world.scenario import Scenario
-from world.telemetry import StepTelemetry, telemetry_from_record
+from world.telemetry import StepTelemetry
 
 APPLICATION_ID = "ccmpc"
 TIMELINE_S = "sim_time"
 TIMELINE_STEP = "step"
 FILE_FLUSH_TICK_S = 1.0
 # Rows are buffered and sent as columns (one send_columns call per entity) at most this long
-# after they are logged: a viewer sees a step within it, and a fast replay sends few calls.
+# after they are logged: a viewer sees a step within it; a file, whose batcher flushes once a
+# second anyway, is sent once a second; a fast replay sends few calls.
 SEND_INTERVAL_S = 0.25
+FILE_SEND_INTERVAL_S = 1.0
 
 # Entity paths: the world view lives under WORLD, time series under PLOTS.
 WORLD = "world"
@@ -400,13 +401,3 @@ def about_markdown(scenario: Scenario) -> str:
             "formation centre.",
         ]
     )
-
-
-def log_record(stream: rr.RecordingStream, record: RunRecord) -> None:
-    """Replay a finished run: the same calls, in the same order, as when it was logged live."""
-    scenario = record.resolved_scenario()
-    logger = RunLogger(stream, scenario)
-    logger.log_static()
-    for k in range(len(record.inputs)):
-        logger.log_step(telemetry_from_record(record, k))
-    logger.flush()

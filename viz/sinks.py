@@ -16,18 +16,19 @@ import time
 import urllib.parse
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import rerun as rr
 
 from viz.blueprint import default_blueprint
 from viz.options import VizOptions
-from viz.recording import RunLogger, new_stream
+from viz.recording import FILE_SEND_INTERVAL_S, RunLogger, new_stream
 from world.scenario import Scenario
 from world.telemetry import StepTelemetry
 
 log = logging.getLogger("viz")
 
-FILE_QUEUE_STEPS = 20_000
+FILE_QUEUE_STEPS = 2_000
 VIEWER_QUEUE_STEPS = 2_000
 VIEWER_MEMORY_LIMIT = "25%"
 WEB_SERVER_MEMORY_LIMIT = "512MiB"
@@ -96,6 +97,8 @@ class SinkWorker:
             stream = new_stream(self.recording_id, file=self.sink.is_file)
             self.sink.connect(stream)
             logger = RunLogger(stream, self.scenario)
+            if self.sink.is_file:
+                logger.send_interval_s = FILE_SEND_INTERVAL_S
             logger.log_static()
             while True:
                 try:
@@ -128,6 +131,16 @@ class SinkWorker:
             self.sink.stats.dropped += 1
 
 
+def viewer_executable() -> str | None:
+    """The viewer binary that ships with the SDK (None: let the SDK look for `rerun` on PATH)."""
+    try:
+        import rerun_cli
+    except ImportError:
+        return None
+    binary = Path(rerun_cli.__file__).with_name("rerun")
+    return str(binary) if binary.exists() else None
+
+
 def web_viewer_url(grpc_url: str, web_port: int) -> str:
     """The page that opens the web viewer on the data of grpc_url."""
     host = urllib.parse.urlsplit(grpc_url.replace("rerun+http", "http", 1)).hostname
@@ -151,11 +164,13 @@ def sinks_for(
         port = options.grpc_port
 
         def spawn(stream: rr.RecordingStream) -> None:
-            stream.spawn(
+            rr.spawn(
                 port=port,
                 memory_limit=VIEWER_MEMORY_LIMIT,
                 hide_welcome_screen=True,
+                executable_path=viewer_executable(),
                 default_blueprint=blueprint,
+                recording=stream,
             )
 
         sinks.append(Sink("viewer", spawn))

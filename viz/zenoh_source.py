@@ -15,7 +15,7 @@ import time
 
 import zenoh
 
-from viz.options import VizOptions
+from viz.options import VizOptions, viz_token_key
 from viz.runner import (
     DRAIN_S,
     EXIT_FAILED,
@@ -40,11 +40,6 @@ from world.wire import (
 
 log = logging.getLogger("viz")
 QUERY_TIMEOUT_S = 5.0
-
-
-def viz_token_key(keys: KeySpace) -> str:
-    """The logger's liveliness token: declared once it receives the run's telemetry."""
-    return f"{keys.root}/alive/viz"
 
 
 def from_zenoh(args: argparse.Namespace, options: VizOptions, stop: Stop) -> int:

@@ -1,0 +1,196 @@
+"""What Rerun logging costs a run: wall time of the in-process loop, and the logger's memory.
+
+    python -m scripts.bench_viz wall --duration 20 --repeats 3
+    python -m scripts.bench_viz memory --steps 10000
+
+wall: the paper scenario in-process, interleaved: without Rerun; with an .rrd file; with a file
+and a viewer (a windowless `rerun --serve-grpc`); with a file and that viewer SIGKILLed after a
+third of the steps. Prints each run's loop wall time and the medians; records are compared
+with the plain run's (compute_s aside) and must be identical.
+memory: feeds the logger child steps of the paper run as fast as it takes them (file + a
+viewer URL nobody answers) and samples the child's resident memory.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import os
+import resource
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import fields, replace
+from pathlib import Path
+
+import numpy as np
+import rerun_cli
+
+from agents.inprocess import run_inprocess
+from viz.live import LoggerProcess
+from viz.options import VizOptions
+from world.record import RunRecord
+from world.scenario import default_scenario, with_overrides
+from world.telemetry import telemetry_from_record
+
+RERUN = Path(rerun_cli.__file__).with_name("rerun")
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+@contextlib.contextmanager
+def windowless_viewer() -> Iterator[tuple[subprocess.Popen[bytes], str]]:
+    port = free_port()
+    proc = subprocess.Popen(
+        [str(RERUN), "--serve-grpc", "--port", str(port)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
+    try:
+        while True:
+            with socket.socket() as sock:
+                if sock.connect_ex(("127.0.0.1", port)) == 0:
+                    break
+            time.sleep(0.05)
+        yield proc, f"rerun+http://127.0.0.1:{port}/proxy"
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+
+
+def same_record(a: RunRecord, b: RunRecord) -> bool:
+    return all(
+        np.array_equal(getattr(a, f.name), getattr(b, f.name))
+        for f in fields(RunRecord)
+        if f.name != "compute_s"
+    )
+
+
+def wall(duration_s: float, repeats: int) -> None:
+    scenario = with_overrides(default_scenario(), duration_s=duration_s)
+    run_inprocess(with_overrides(scenario, duration_s=0.4))  # compile the kernels first
+    tmp = Path(tempfile.mkdtemp(prefix="ccmpc-bench-"))
+    kill_at = scenario.step_count // 3
+    reference: RunRecord | None = None
+    times: dict[str, list[float]] = {}
+    cpus: dict[str, list[tuple[float, float]]] = {}
+
+    def timed(name: str, options: VizOptions | None, kill: Callable[[], None] | None) -> None:
+        nonlocal reference
+        children = resource.getrusage(resource.RUSAGE_CHILDREN)
+        cpu = time.process_time()
+        start = time.perf_counter()
+        if options is None:
+            record = run_inprocess(scenario)
+            loop_s = close_s = time.perf_counter() - start
+            loop_cpu_s = time.process_time() - cpu
+        else:
+            with LoggerProcess(scenario, options) as viz:
+
+                def on_step(k: int, states: np.ndarray, result: object) -> None:
+                    viz.on_step(k, states, result)  # type: ignore[arg-type]
+                    if kill is not None and k == kill_at:
+                        kill()
+
+                record = run_inprocess(scenario, on_step=on_step)
+                loop_s = time.perf_counter() - start
+                loop_cpu_s = time.process_time() - cpu
+            close_s = time.perf_counter() - start
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        logger_cpu_s = (after.ru_utime - children.ru_utime) + (after.ru_stime - children.ru_stime)
+        reference = reference or record
+        times.setdefault(name, []).append(loop_s)
+        cpus.setdefault(name, []).append((loop_cpu_s, logger_cpu_s))
+        print(
+            f"{name:22s} loop {loop_s:6.2f} s wall, {loop_cpu_s:6.2f} s CPU; logger child "
+            f"{logger_cpu_s:5.2f} s CPU; closed after {close_s:6.2f} s; "
+            f"record identical: {same_record(record, reference)}",
+            flush=True,
+        )
+
+    for i in range(repeats):
+        timed("no rerun", None, None)
+        timed("file", VizOptions(save=tmp / f"f{i}.rrd"), None)
+        with windowless_viewer() as (_, url):
+            timed("file + viewer", VizOptions(save=tmp / f"v{i}.rrd", connect_viewer=url), None)
+        with windowless_viewer() as (viewer, url):
+            options = VizOptions(save=tmp / f"k{i}.rrd", connect_viewer=url)
+            timed("file + killed viewer", options, lambda v=viewer: os.killpg(v.pid, 9))
+    base = statistics.median(times["no rerun"])
+    print(f"\n{scenario.step_count} steps, load average {os.getloadavg()[0]:.1f}")
+    base_cpu = statistics.median(c for c, _ in cpus["no rerun"])
+    for name, values in times.items():
+        median = statistics.median(values)
+        loop_cpu = statistics.median(c for c, _ in cpus[name])
+        child_cpu = statistics.median(c for _, c in cpus[name])
+        print(
+            f"{name:22s} median wall {median:6.2f} s ({100 * (median / base - 1):+.1f} %), "
+            f"loop CPU {loop_cpu:6.2f} s ({100 * (loop_cpu / base_cpu - 1):+.1f} %), "
+            f"logger CPU {child_cpu:5.2f} s ({100 * child_cpu / base_cpu:.1f} % of the loop's)"
+        )
+
+
+def rss_mb(pid: int) -> float:
+    with open(f"/proc/{pid}/status") as status:
+        for line in status:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def memory(steps: int, rate_hz: float) -> None:
+    base = run_inprocess(with_overrides(default_scenario(), duration_s=10.0))
+    scenario = with_overrides(default_scenario(), duration_s=steps * 0.2)
+    dead = f"rerun+http://127.0.0.1:{free_port()}/proxy"
+    tmp = Path(tempfile.mkdtemp(prefix="ccmpc-bench-"))
+    options = VizOptions(save=tmp / "long.rrd", connect_viewer=dead)
+    samples: list[float] = []
+    start = time.perf_counter()
+    with LoggerProcess(scenario, options) as viz:
+        for k in range(steps):
+            step = telemetry_from_record(base, k % len(base.inputs))
+            viz.submit(replace(step, k=k, t_s=k * 0.2))
+            if k % 200 == 0:
+                samples.append(rss_mb(viz.process.pid))
+            time.sleep(max(0.0, start + (k + 1) / rate_hz - time.perf_counter()))
+        samples.append(rss_mb(viz.process.pid))
+    size_mb = (tmp / "long.rrd").stat().st_size / 1e6
+    quarter = len(samples) // 4
+    print(
+        f"{steps} steps at {rate_hz:g}/s to a file and a viewer nobody answers: logger RSS "
+        f"{samples[quarter]:.0f} MB after a quarter, {max(samples):.0f} MB peak, "
+        f"{samples[-1]:.0f} MB at the end; .rrd {size_mb:.1f} MB; {viz.dropped} steps dropped "
+        f"by the pipe; exit {viz.process.returncode}"
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m scripts.bench_viz", description=__doc__)
+    sub = parser.add_subparsers(dest="what", required=True)
+    w = sub.add_parser("wall")
+    w.add_argument("--duration", type=float, default=20.0)
+    w.add_argument("--repeats", type=int, default=3)
+    m = sub.add_parser("memory")
+    m.add_argument("--steps", type=int, default=10_000)
+    m.add_argument("--rate", type=float, default=200.0, help="steps per second fed")
+    args = parser.parse_args(argv)
+    if args.what == "wall":
+        wall(args.duration, args.repeats)
+    else:
+        memory(args.steps, args.rate)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
