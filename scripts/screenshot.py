@@ -50,6 +50,17 @@ def drawn_fraction(png: Path) -> float:
     return float((grey > 60).mean())
 
 
+def save_at_window_size(png: Path, out: Path, size: str) -> None:
+    """The viewer renders at twice the window size (HiDPI); the README needs no more than it."""
+    from PIL import Image
+
+    width, height = (int(v) for v in size.split("x"))
+    with Image.open(png) as image:
+        image.convert("RGB").resize((width, height), Image.Resampling.LANCZOS).save(
+            out, optimize=True
+        )
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     tool = Path(os.environ.get("SCREENSHOT_RRD", DEFAULT_TOOL))
@@ -92,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
         if best is None:
             print("error: the viewer took no screenshot", file=sys.stderr)
             return 1
-        shutil.copyfile(best[1], args.out)
+        save_at_window_size(best[1], args.out, args.size)
     print(args.out)
     return 0
 

@@ -60,17 +60,26 @@ def default_blueprint(scenario: Scenario, *, play_state: str = "following") -> r
     e0_robot = float(np.sqrt(np.sum(start.error_robot[0] ** 2 * q, axis=-1)).max())
     e0_lateral = float(np.abs(start.error_robot[0][:, 1]).max())
     legend = rrb.PlotLegend(corner="RightTop", visible=True)
+    # The whole run on the x axis, live or replayed (following the cursor would scroll it away).
+    whole_run = rrb.TimeAxis(
+        view_range=rrb.TimeRange(
+            start=rrb.TimeRangeBoundary.absolute(seconds=0.0),
+            end=rrb.TimeRangeBoundary.absolute(seconds=scenario.step_count * scenario.run.dt_s),
+        )
+    )
     plots = rrb.Vertical(
         rrb.TimeSeriesView(
             origin=rec.ERROR_FORMATION,
             name="Formation error e(t)",
             plot_legend=legend,
+            axis_x=whole_run,
             axis_y=rrb.ScalarAxis(range=[0.0, 1.1 * max(e0, 1e-3)]),
         ),
         rrb.TimeSeriesView(
             origin=rec.ERROR_ROBOT,
             name="Per-robot error |e_j|_Q = sqrt(e_j^T Q e_j)",
             plot_legend=legend,
+            axis_x=whole_run,
             axis_y=rrb.ScalarAxis(range=[0.0, 1.1 * max(e0_robot, 1e-3)]),
         ),
         rrb.Tabs(
@@ -78,12 +87,18 @@ def default_blueprint(scenario: Scenario, *, play_state: str = "following") -> r
                 origin="plots/residual",
                 name="Terminal |e_jy(t_k+T)|: lines before repair, x after",
                 plot_legend=rrb.PlotLegend(visible=False),
+                axis_x=whole_run,
                 axis_y=rrb.ScalarAxis(range=[0.0, 1.1 * max(e0_lateral, 0.1)]),
             ),
-            rrb.TimeSeriesView(origin=rec.GENERATIONS, name="Generations completed"),
-            rrb.TimeSeriesView(origin=rec.BEST_COST, name="Best cost J_j"),
-            rrb.TimeSeriesView(origin=rec.DEADLINE_MISSES, name="Deadline misses (total)"),
-            rrb.TimeSeriesView(origin=rec.INPUTS_MISSING, name="Inputs missing (total)"),
+            *(
+                rrb.TimeSeriesView(origin=origin, name=name, axis_x=whole_run)
+                for origin, name in (
+                    (rec.GENERATIONS, "Generations completed"),
+                    (rec.BEST_COST, "Best cost J_j"),
+                    (rec.DEADLINE_MISSES, "Deadline misses (total)"),
+                    (rec.INPUTS_MISSING, "Inputs missing (total)"),
+                )
+            ),
             active_tab=0,
         ),
         rrb.Spatial2DView(

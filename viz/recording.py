@@ -269,12 +269,13 @@ class RunLogger:
             rr.LineStrips2D([*grid, frame], radii=0.004, colors=[style.GRAPH_RGBA]),
             static=True,
         )
+        # The viewer draws a label below its point: the points sit a little above the lines.
         ticks = [
-            ([-0.15, 0.0], "0"),
-            ([-0.15, 0.5], "0.5"),
-            ([-0.15, 1.0], "1"),
-            ([0.3, -0.12], "generation 1"),
-            ([CHART_WIDTH, -0.12], f"{generations}"),
+            ([-0.15, 0.07], "0"),
+            ([-0.15, 0.57], "0.5"),
+            ([-0.15, 1.07], "1"),
+            ([0.3, -0.04], "generation 1"),
+            ([CHART_WIDTH, -0.04], f"{generations}"),
         ]
         self.stream.log(
             CONVERGENCE_TICKS,
