@@ -5,9 +5,12 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import math
 import os
+import subprocess
 import sys
 import time
+from collections.abc import Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from multiprocessing import get_context
@@ -17,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from scripts.cli import ProgressBar, add_scenario_arguments, fail, scenario_from_args
-from world.convergence import judge_run, scenario_windows
+from world.convergence import judge_run, scenario_reach_times, scenario_windows
 from world.record import RunRecord
 from world.scenario import Scenario, ScenarioError, scenario_from_dict, scenario_from_json
 
@@ -81,30 +84,35 @@ class Task:
 
 @dataclass(frozen=True)
 class TaskDone:
-    """A finished run: where its record is and how long it took (wall time, seconds)."""
+    """A finished run: where its record is, its wall time and its worker's CPU time (s).
+
+    CPU time is what the run costs on a machine that others share; wall time is what it took.
+    """
 
     case: str
     seed: int
     record_path: str
     wall_s: float
+    cpu_s: float
 
 
 def run_task(task: Task) -> TaskDone:
     """One seeded run in a worker process; its record is written to task.record_path."""
     from agents.inprocess import run_inprocess  # the worker imports the solvers, not the parent
 
-    start = time.perf_counter()
+    start, start_cpu = time.perf_counter(), time.process_time()
     record = run_inprocess(scenario_from_json(task.scenario_json))
-    wall_s = time.perf_counter() - start
+    wall_s, cpu_s = time.perf_counter() - start, time.process_time() - start_cpu
     record.save(task.record_path)
-    return TaskDone(task.case, task.seed, task.record_path, wall_s)
+    return TaskDone(task.case, task.seed, task.record_path, wall_s, cpu_s)
 
 
 # ---------------------------------------------------------------------------------------------
-# Summary: every number recomputable from the records (wall time aside, which they do not hold)
+# Summary: every number recomputable from the records (wall and CPU time aside: a record holds
+# only the optimiser's compute_s)
 
 
-def run_row(case: str, record: RunRecord, wall_s: float | None) -> dict[str, Any]:
+def run_row(case: str, record: RunRecord, done: TaskDone | None) -> dict[str, Any]:
     scenario = record.resolved_scenario()
     judged = judge_run(scenario, record.error)
     return {
@@ -115,17 +123,24 @@ def run_row(case: str, record: RunRecord, wall_s: float | None) -> dict[str, Any
         "window_mean": judged.mean,
         "window_max": judged.max,
         "final_error": float(record.error[-1]),
-        "wall_s": wall_s,
+        "reach_s": [  # None: never reached (JSON has no NaN)
+            float(v) if math.isfinite(v) else None
+            for v in scenario_reach_times(scenario, record.error)
+        ],
+        "wall_s": None if done is None else done.wall_s,
+        "cpu_s": None if done is None else done.cpu_s,
     }
 
 
-def case_summary(case: str, records: list[RunRecord], walls: list[float | None]) -> dict[str, Any]:
+def case_summary(
+    case: str, records: list[RunRecord], dones: list[TaskDone | None]
+) -> dict[str, Any]:
     """Per-case statistics over its runs (E_T std with ddof = 1; 0 for a single run)."""
-    rows = [run_row(case, r, w) for r, w in zip(records, walls, strict=True)]
+    rows = [run_row(case, r, d) for r, d in zip(records, dones, strict=True)]
     e_t = np.array([row["E_T"] for row in rows])
     compute_ms = 1e3 * np.concatenate([r.compute_s.ravel() for r in records])
     residual = np.concatenate([r.terminal_residual.ravel() for r in records])
-    known_walls = [w for w in walls if w is not None]
+    known = [d for d in dones if d is not None]
     return {
         "case": case,
         "description": CASES[case].description if case in CASES else "",
@@ -138,13 +153,21 @@ def case_summary(case: str, records: list[RunRecord], walls: list[float | None])
         "window_mean": float(np.mean([row["window_mean"] for row in rows])),
         "window_max": float(np.max([row["window_max"] for row in rows])),
         "final_error_mean": float(np.mean([row["final_error"] for row in rows])),
+        # Per formation phase: mean time from its start to the first e(t) <= 0.05, over the
+        # runs that got there (reach_count of them).
+        "reach_s_mean": [_nanmean(v) for v in zip(*(row["reach_s"] for row in rows), strict=True)],
+        "reach_count": [
+            sum(x is not None for x in v)
+            for v in zip(*(row["reach_s"] for row in rows), strict=True)
+        ],
         "compute_ms_mean": float(compute_ms.mean()),
         "compute_ms_p99": float(np.percentile(compute_ms, 99)),
         "repaired_fraction": float(np.mean([r.repaired.mean() for r in records])),
         "terminal_residual_median": float(np.median(residual)),
         "terminal_residual_max": float(residual.max()),
         "iterations_mean": float(np.mean([r.generations.mean() for r in records])),
-        "wall_s_mean": float(np.mean(known_walls)) if known_walls else None,
+        "wall_s_mean": float(np.mean([d.wall_s for d in known])) if known else None,
+        "cpu_s_mean": float(np.mean([d.cpu_s for d in known])) if known else None,
     }
 
 
@@ -159,6 +182,7 @@ CSV_FIELDS = (
     "window_mean",
     "window_max",
     "final_error_mean",
+    "reach_s_mean",
     "compute_ms_mean",
     "compute_ms_p99",
     "repaired_fraction",
@@ -166,25 +190,27 @@ CSV_FIELDS = (
     "terminal_residual_max",
     "iterations_mean",
     "wall_s_mean",
+    "cpu_s_mean",
 )
 
 
 def write_summary(
     out: Path,
     records: dict[str, list[RunRecord]],
-    walls: dict[str, list[float | None]],
+    dones: dict[str, list[TaskDone | None]],
     extra: dict[str, Any],
 ) -> dict[str, Any]:
     """summary.json (cases, runs, campaign facts) and summary.csv (one row per case)."""
-    cases = [case_summary(c, records[c], walls[c]) for c in records]
-    runs = [run_row(c, r, w) for c in records for r, w in zip(records[c], walls[c], strict=True)]
+    cases = [case_summary(c, records[c], dones[c]) for c in records]
+    runs = [run_row(c, r, d) for c in records for r, d in zip(records[c], dones[c], strict=True)]
     summary = {**extra, "cases": cases, "runs": runs}
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     with (out / "summary.csv").open("w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=CSV_FIELDS, extrasaction="ignore")
         writer.writeheader()
         for row in cases:
-            writer.writerow(row)
+            # A list per formation phase: one cell, values joined by ";".
+            writer.writerow({**row, "reach_s_mean": ";".join(f"{v}" for v in row["reach_s_mean"])})
     return summary
 
 
@@ -209,10 +235,12 @@ def write_figures(out: Path, records: dict[str, list[RunRecord]]) -> list[Path]:
     written = []
     if all(c in records for c in REPAIR_PAIR):
         path = folder / "fig3_trajectories.png"
-        figures.trajectory_figure(
-            [(f"{label[c]} (seed {_seed(records[c][0])})", records[c][0]) for c in REPAIR_PAIR],
-            path,
-        )
+        panels = [(f"{label[c]}, seed {_seed(records[c][0])}", records[c][0]) for c in REPAIR_PAIR]
+        # The paper's point is that runs without repair sometimes go wrong: show the worst too.
+        worst = max(records[REPAIR_PAIR[0]], key=lambda r: float(r.E_T))
+        if worst is not records[REPAIR_PAIR[0]][0]:
+            panels.insert(1, (f"{label[REPAIR_PAIR[0]]}, worst E_T (seed {_seed(worst)})", worst))
+        figures.trajectory_figure(panels, path)
         written.append(path)
         path = folder / "fig4_error_repair.png"
         figures.error_band_figure(
@@ -242,6 +270,11 @@ def write_figures(out: Path, records: dict[str, list[RunRecord]]) -> list[Path]:
     )
     written.append(path)
     return written
+
+
+def _nanmean(values: Sequence[float | None]) -> float | None:
+    finite = [v for v in values if v is not None]
+    return float(np.mean(finite)) if finite else None
 
 
 def _seed(record: RunRecord) -> int:
@@ -352,29 +385,56 @@ def main(argv: list[str] | None = None) -> int:
     wall_s = time.perf_counter() - start
 
     records: dict[str, list[RunRecord]] = {case: [] for case in cases}
-    walls: dict[str, list[float | None]] = {case: [] for case in cases}
+    dones: dict[str, list[TaskDone | None]] = {case: [] for case in cases}
     for item in sorted(done, key=lambda d: (cases.index(d.case), d.seed)):
         records[item.case].append(RunRecord.load(item.record_path))
-        walls[item.case].append(item.wall_s)
+        dones[item.case].append(item)
     summary = write_summary(
         args.out,
         records,
-        walls,
+        dones,
         {
             "command": " ".join(["python -m scripts.experiment", *(argv or sys.argv[1:])]),
             "campaign_wall_s": wall_s,
+            "campaign_cpu_s": sum(item.cpu_s for item in done),
             "workers": workers,
+            "git_commit": _git_commit(),
             "criterion": "e(t) <= 0.05 throughout every judged window (world.convergence)",
             "windows_s": scenario_windows(base).tolist(),
         },
     )
     figures = [] if args.no_figures else write_figures(args.out, records)
     print(format_table(summary["cases"]))
-    print(f"campaign      {len(tasks)} runs in {wall_s:.1f} s on {workers} workers")
+    cpu_s = sum(item.cpu_s for item in done)
+    print(
+        f"campaign      {len(tasks)} runs in {wall_s:.1f} s on {workers} workers "
+        f"({cpu_s:.0f} CPU-s in the runs)"
+    )
     print(f"summary       {args.out / 'summary.json'}, {args.out / 'summary.csv'}")
     for path in figures:
         print(f"figure        {path}")
     return 0
+
+
+def _git_commit() -> str | None:
+    """The commit the code ran from (with "+dirty" for local changes), if this is a checkout."""
+    root = Path(__file__).resolve().parents[1]
+    try:
+        head = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=10
+        )
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=root,
+            capture_output=True,
+            text=True,
+            timeout=10,
+        )
+    except (OSError, subprocess.SubprocessError):
+        return None
+    if head.returncode != 0:
+        return None
+    return head.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
 
 
 class RunFailedError(RuntimeError):
@@ -419,15 +479,17 @@ def format_table(cases: list[dict[str, Any]]) -> str:
     """The summary as a fixed-width table for the terminal."""
     header = (
         f"{'case':<16} {'runs':>4} {'E_T mean':>9} {'std':>7} {'min':>7} {'max':>7} "
-        f"{'conv':>5} {'win mean':>9} {'win max':>8} {'ms/step':>8} {'p99 ms':>7}"
+        f"{'conv':>5} {'win mean':>9} {'win max':>8} {'reach s':>11} {'ms/step':>8} "
+        f"{'p99 ms':>7}"
     )
     lines = [header]
     for c in cases:
+        reach = "/".join("-" if v is None else f"{v:.1f}" for v in c["reach_s_mean"])
         lines.append(
             f"{c['case']:<16} {c['runs']:>4} {c['E_T_mean']:>9.4f} {c['E_T_std']:>7.4f} "
             f"{c['E_T_min']:>7.4f} {c['E_T_max']:>7.4f} {c['converged']:>2}/{c['runs']:<2} "
-            f"{c['window_mean']:>9.4f} {c['window_max']:>8.4f} {c['compute_ms_mean']:>8.2f} "
-            f"{c['compute_ms_p99']:>7.2f}"
+            f"{c['window_mean']:>9.4f} {c['window_max']:>8.4f} {reach:>11} "
+            f"{c['compute_ms_mean']:>8.2f} {c['compute_ms_p99']:>7.2f}"
         )
     return "\n".join(lines)
 

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from scripts import experiment
-from world.convergence import judge_error, judged_windows, scenario_windows
+from world.convergence import judge_error, judged_windows, reach_times, scenario_windows
 from world.errors import error_norm, performance_index, robot_errors
 from world.record import RunRecord
 from world.scenario import default_scenario
@@ -86,6 +86,7 @@ def test_tiny_campaign_summary_is_what_its_records_say(tmp_path: Path) -> None:
         tail = [e[round(5.0 / 0.2) :] for e in errors]
         converged = sum(bool(np.all(e <= 0.05)) for e in tail)
         compute_ms = 1e3 * np.concatenate([r.compute_s.ravel() for r in records])
+        first_below = [0.2 * int(np.flatnonzero(e <= 0.05)[0]) for e in errors if (e <= 0.05).any()]
         row = by_case[case]
         assert row["runs"] == 2
         assert row["E_T_mean"] == pytest.approx(e_t.mean(), rel=1e-12)
@@ -98,6 +99,10 @@ def test_tiny_campaign_summary_is_what_its_records_say(tmp_path: Path) -> None:
         assert row["compute_ms_mean"] == pytest.approx(compute_ms.mean(), rel=1e-9)
         assert row["compute_ms_p99"] == pytest.approx(np.percentile(compute_ms, 99), rel=1e-9)
         assert row["compute_ms_mean"] > 0
+        assert row["reach_count"] == [len(first_below)]
+        if first_below:
+            assert row["reach_s_mean"][0] == pytest.approx(np.mean(first_below), rel=1e-12)
+        assert row["wall_s_mean"] > 0 and row["cpu_s_mean"] > 0
         for key in ("E_T_mean", "converged", "compute_ms_p99"):
             assert float(csv_rows[case][key]) == pytest.approx(float(row[key]), rel=1e-12)
     # The case settings reached the runs.
@@ -195,3 +200,14 @@ def test_criterion_looks_only_inside_the_windows_ends_included() -> None:
     np.testing.assert_allclose(judged.window_mean, [0.011, 0.01])
     assert judged.mean == pytest.approx((0.011 * 26 + 0.01 * 26) / 52)
     assert math.isclose(judged.max, 0.036)
+
+
+def test_reach_times_count_from_each_phase_start() -> None:
+    t = np.arange(501) * 0.2
+    error = np.full(501, 0.01)
+    error[:36] = 0.5  # first e <= 0.05 at t = 7.2 s
+    error[240:258] = 0.2  # rises before the switch at 50 s, first small again at 51.6 s
+    np.testing.assert_allclose(reach_times(t, error, [0.0, 50.0]), [7.2, 1.6])
+    error[250:] = 0.2  # never again after the switch
+    assert np.isnan(reach_times(t, error, [0.0, 50.0])[1])
+    assert np.isnan(reach_times(t, error, [120.0])[0])  # a phase after the run

@@ -57,14 +57,14 @@ def _trajectories(ax: Axes, record: RunRecord, sample_every_s: float) -> None:
     colours = [f"C{j}" for j in range(states.shape[1])]
     for j, colour in enumerate(colours):
         ax.plot(states[:, j, 0], states[:, j, 1], color=colour, lw=0.9, label=f"robot {j + 1}")
-        ax.scatter(
-            states[sampled, j, 0],
-            states[sampled, j, 1],
-            color="k",
-            s=12,
-            zorder=3,
-            label="robot positions" if j == 0 else None,
-        )
+    ax.scatter(
+        states[sampled, :, 0].ravel(),
+        states[sampled, :, 1].ravel(),
+        color="k",
+        s=12,
+        zorder=3,
+        label=f"robots every {sample_every_s:g} s",
+    )
     centre = states[sampled, :, :2].mean(axis=1)
     ax.scatter(
         centre[:, 0],
@@ -129,6 +129,15 @@ def error_comparison_figure(
     ax = fig.subplots()
     for i, (label, t, errors) in enumerate(series):
         colour = f"C{i}"
+        if np.all(errors == errors[0]):  # a deterministic optimiser: every seed gives this run
+            ax.plot(
+                t,
+                _floor(errors[0]),
+                color=colour,
+                lw=1.4,
+                label=f"{label} (n = {len(errors)}, identical)",
+            )
+            continue
         ax.plot(t, _floor(errors.mean(axis=0)), color=colour, lw=1.4, label=f"{label}: mean")
         ax.plot(
             t,

@@ -84,3 +84,25 @@ def judge_run(scenario: Scenario, error: np.ndarray, threshold: float = THRESHOL
     """Judge a run's e(t) (K + 1,), sampled at t_k = k dt, by the scenario's windows."""
     t_s = np.arange(len(error)) * scenario.run.dt_s
     return judge_error(t_s, error, scenario_windows(scenario), threshold)
+
+
+def reach_times(
+    t_s: np.ndarray, error: np.ndarray, starts_s: Sequence[float], threshold: float = THRESHOLD
+) -> np.ndarray:
+    """How fast e(t) falls: for each formation phase start s (P,), the time from s to the first
+    sample t >= s with e(t) <= threshold (NaN if none, or if s is after the run). -> (P,) s."""
+    out = np.full(len(starts_s), np.nan)
+    for i, start in enumerate(starts_s):
+        below = (t_s >= start - _TIME_SLACK_S) & (error <= threshold)
+        if below.any():
+            out[i] = t_s[np.argmax(below)] - start
+    return out
+
+
+def scenario_reach_times(
+    scenario: Scenario, error: np.ndarray, threshold: float = THRESHOLD
+) -> np.ndarray:
+    """reach_times of a run's e(t) (K + 1,) for each formation phase that starts in the run."""
+    t_s = np.arange(len(error)) * scenario.run.dt_s
+    starts = [p.start_s for p in scenario.formation if p.start_s < t_s[-1]]
+    return reach_times(t_s, error, starts, threshold)
