@@ -392,20 +392,24 @@ def test_a_viewer_that_never_answers_does_not_hold_up_the_run(tmp_path: Path) ->
 DRIVER = textwrap.dedent(
     """
     import sys, time
+    from dataclasses import replace
     from pathlib import Path
-    from agents.inprocess import run_inprocess
     from tests.test_viz import tiny_scenario
     from viz.live import LoggerProcess
     from viz.options import VizOptions
+    from world.record import RunRecord
+    from world.telemetry import telemetry_from_record
 
+    # A control loop as the logger sees it: a step every 30 ms (the steps of a short record).
+    record = RunRecord.load(sys.argv[2])
     scenario = tiny_scenario(duration_s=20.0)
     with LoggerProcess(scenario, VizOptions(save=Path(sys.argv[1]))) as viz:
-        def on_step(k, states, result):
-            viz.on_step(k, states, result)
-            print(k, flush=True)
-            time.sleep(0.03)
         try:
-            run_inprocess(scenario, on_step=on_step)
+            for k in range(scenario.step_count):
+                step = telemetry_from_record(record, k % len(record.inputs))
+                viz.submit(replace(step, k=k, t_s=k * scenario.run.dt_s))
+                print(k, flush=True)
+                time.sleep(0.03)
         except KeyboardInterrupt:
             print("interrupted", flush=True)
     sys.exit(130)
@@ -413,11 +417,12 @@ DRIVER = textwrap.dedent(
 )
 
 
-def test_ctrl_c_leaves_a_complete_valid_recording(tmp_path: Path) -> None:
-    """SIGINT to the whole process group (what Ctrl-C does) during an in-process run."""
-    out = tmp_path / "run.rrd"
+def test_ctrl_c_leaves_a_complete_valid_recording(tmp_path: Path, tiny_record: RunRecord) -> None:
+    """SIGINT to the whole process group (what Ctrl-C does) while an in-process run logs."""
+    out, npz = tmp_path / "run.rrd", tmp_path / "run.npz"
+    tiny_record.save(npz)
     proc = subprocess.Popen(
-        [sys.executable, "-c", DRIVER, str(out)],
+        [sys.executable, "-c", DRIVER, str(out), str(npz)],
         env=ENV,
         cwd=ROOT,
         stdout=subprocess.PIPE,

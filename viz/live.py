@@ -4,8 +4,9 @@ The control loop only copies each step into a bounded queue (a full queue drops 
 counts it); a writer thread encodes and writes it to the child, which runs every Rerun sink.
 Rerun never runs in the control process, so a viewer that is missing, slow or killed cannot
 block the loop or grow its memory. Closing the pipe ends the child: it logs what it has,
-flushes and closes its sinks. The child ignores SIGINT (Ctrl-C reaches the whole process group)
-and finishes when this process closes the pipe, even if this process dies.
+flushes and closes its sinks. The child runs in its own session and ignores SIGINT, so Ctrl-C
+stops the run, not the logging; it finishes when this process closes the pipe, even if this
+process dies.
 """
 
 from __future__ import annotations
@@ -102,8 +103,14 @@ class LoggerProcess:
         argv = [sys.executable, "-m", "viz", "--stdin", "--run-id", run_id]
         if recording_id is not None:
             argv += ["--recording-id", recording_id]
+        # Its own session: Ctrl-C in the terminal reaches this process, not the child, even
+        # while the child is still importing; the child ends when the pipe closes.
         self.process = subprocess.Popen(
-            argv + options.argv(), stdin=subprocess.PIPE, env=env, cwd=os.getcwd()
+            argv + options.argv(),
+            stdin=subprocess.PIPE,
+            env=env,
+            cwd=os.getcwd(),
+            start_new_session=True,
         )
         self._header = encode_scenario(scenario, run_id)
         self._writer = threading.Thread(target=self._write, name="viz-pipe", daemon=True)

@@ -100,6 +100,8 @@ class Session:
         done = self.pipeline.close()
         for name, stats in self.pipeline.stats().items():
             line = f"viz: {name}: {stats.logged} steps logged, {stats.dropped} dropped"
+            if stats.unlogged:
+                line += f", {stats.unlogged} still queued when it was closed"
             print(line + (f", failed: {stats.error}" if stats.error else ""), file=sys.stderr)
         failed = any(s.error for s in self.pipeline.stats().values())
         if code == EXIT_OK and (failed or not done):

@@ -1,7 +1,7 @@
 """One recording stream and one thread per sink, so that a stuck viewer never holds up the file.
 
 A stream whose viewer never answers buffers up to the batcher's 100 MiB in flight and then
-blocks its log calls; spawning a viewer that cannot open a window blocks for about 11 s. Each
+blocks its log calls (measured with rerun-sdk 0.41). Each
 sink therefore has its own stream, its own thread and its own bounded queue of steps: when a
 sink falls behind, its queue drops steps (counted) and the other sinks are not affected.
 """
@@ -11,6 +11,8 @@ from __future__ import annotations
 import contextlib
 import logging
 import queue
+import socket
+import subprocess
 import threading
 import time
 import urllib.parse
@@ -31,17 +33,25 @@ log = logging.getLogger("viz")
 FILE_QUEUE_STEPS = 2_000
 VIEWER_QUEUE_STEPS = 2_000
 VIEWER_MEMORY_LIMIT = "25%"
+# How long a viewer may take to accept connections (a spawned one binds in about a second).
+VIEWER_START_TIMEOUT_S = 5.0
 WEB_SERVER_MEMORY_LIMIT = "512MiB"
 _END = object()
 
 
 @dataclass
 class SinkStats:
-    """What one sink did: steps logged and dropped, and its error if it failed."""
+    """What one sink did: steps handed to it, logged, dropped (queue full or sink failed), and
+    its error if it failed; steps neither logged nor dropped were still queued at the end."""
 
+    submitted: int = 0
     logged: int = 0
     dropped: int = 0
     error: str | None = None
+
+    @property
+    def unlogged(self) -> int:
+        return self.submitted - self.logged - self.dropped
 
 
 @dataclass
@@ -57,10 +67,13 @@ class Sink:
 class SinkWorker:
     """Logs the run to one sink from its own thread; submit never blocks."""
 
-    def __init__(self, sink: Sink, scenario: Scenario, recording_id: str) -> None:
+    def __init__(
+        self, sink: Sink, scenario: Scenario, stream: rr.RecordingStream, *, connected: bool
+    ) -> None:
         self.sink = sink
         self.scenario = scenario
-        self.recording_id = recording_id
+        self.stream = stream
+        self.connected = connected
         size = FILE_QUEUE_STEPS if sink.is_file else VIEWER_QUEUE_STEPS
         self._queue: queue.Queue[object] = queue.Queue(maxsize=size)
         self._done = threading.Event()
@@ -69,6 +82,7 @@ class SinkWorker:
         self._thread.start()
 
     def submit(self, telemetry: StepTelemetry) -> None:
+        self.sink.stats.submitted += 1
         try:
             self._queue.put_nowait(telemetry)
         except queue.Full:
@@ -92,10 +106,10 @@ class SinkWorker:
 
     def _run(self) -> None:
         stats = self.sink.stats
-        stream: rr.RecordingStream | None = None
+        stream = self.stream
         try:
-            stream = new_stream(self.recording_id, file=self.sink.is_file)
-            self.sink.connect(stream)
+            if not self.connected:
+                self.sink.connect(stream)
             logger = RunLogger(stream, self.scenario)
             if self.sink.is_file:
                 logger.send_interval_s = FILE_SEND_INTERVAL_S
@@ -113,15 +127,15 @@ class SinkWorker:
                 stats.logged += 1
             logger.flush()
         except Exception as exc:  # a sink that fails is reported once; the others go on
-            stats.error = f"{type(exc).__name__}: {exc}"
-            log.error("sink %s failed: %s", self.sink.name, stats.error)
+            if stats.error is None:
+                stats.error = f"{type(exc).__name__}: {exc}"
+                log.error("sink %s failed: %s", self.sink.name, stats.error)
             self._drain()
         finally:
-            if stream is not None:
-                with contextlib.suppress(Exception):
-                    stream.flush(timeout_sec=10.0 if self.sink.is_file else 2.0)
-                with contextlib.suppress(Exception):
-                    stream.disconnect()
+            with contextlib.suppress(Exception):
+                stream.flush(timeout_sec=10.0 if self.sink.is_file else 2.0)
+            with contextlib.suppress(Exception):
+                stream.disconnect()
             self._done.set()
 
     def _drain(self) -> None:
@@ -131,14 +145,67 @@ class SinkWorker:
             self.sink.stats.dropped += 1
 
 
-def viewer_executable() -> str | None:
-    """The viewer binary that ships with the SDK (None: let the SDK look for `rerun` on PATH)."""
+def _fail(exc: Exception) -> Callable[[rr.RecordingStream], None]:
+    def connect(stream: rr.RecordingStream) -> None:
+        raise exc
+
+    return connect
+
+
+def viewer_executable() -> str:
+    """The viewer binary that ships with the SDK, else `rerun` on PATH."""
     try:
         import rerun_cli
     except ImportError:
-        return None
+        return "rerun"
     binary = Path(rerun_cli.__file__).with_name("rerun")
-    return str(binary) if binary.exists() else None
+    return str(binary) if binary.exists() else "rerun"
+
+
+class ViewerUnreachableError(ConnectionError):
+    """Nothing accepts connections at a viewer's address."""
+
+
+def wait_listening(url: str, timeout_s: float) -> None:
+    """Return once something accepts TCP connections at the URL's host and port.
+
+    A gRPC stream towards an address where nothing listens blocks connect_grpc for 5 s, then
+    buffers up to 100 MiB and blocks (measured): a viewer that is not there fails fast instead.
+    """
+    parts = urllib.parse.urlsplit(url.split("+", 1)[-1] if "+" in url else url)
+    host, port = parts.hostname or "127.0.0.1", parts.port or 9876
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            with socket.create_connection((host, port), timeout=0.5):
+                return
+        except OSError:
+            if time.monotonic() > deadline:
+                raise ViewerUnreachableError(
+                    f"no viewer listens at {host}:{port} after {timeout_s:g} s"
+                ) from None
+            time.sleep(0.1)
+
+
+def start_viewer(port: int) -> None:
+    """Start the native viewer on port, unless one listens there already.
+
+    Not rr.spawn: while it waits for the viewer to bind (up to about 11 s when no window can
+    open) every other stream of the process waits with it (measured), the file's included.
+    The viewer runs in its own session, so that it outlives the run and Ctrl-C in the terminal.
+    """
+    with socket.socket() as sock:
+        if sock.connect_ex(("127.0.0.1", port)) == 0:
+            return
+    subprocess.Popen(
+        [
+            viewer_executable(),
+            *("--port", str(port), "--memory-limit", VIEWER_MEMORY_LIMIT),
+            *("--hide-welcome-screen", "--expect-data-soon"),
+        ],
+        stdin=subprocess.DEVNULL,
+        start_new_session=True,
+    )
 
 
 def web_viewer_url(grpc_url: str, web_port: int) -> str:
@@ -147,8 +214,12 @@ def web_viewer_url(grpc_url: str, web_port: int) -> str:
     return f"http://{host}:{web_port}/?url={urllib.parse.quote(grpc_url, safe='')}"
 
 
+def _print_now(text: str) -> None:
+    print(text, flush=True)
+
+
 def sinks_for(
-    options: VizOptions, scenario: Scenario, *, on_url: Callable[[str], None] = print
+    options: VizOptions, scenario: Scenario, *, on_url: Callable[[str], None] = _print_now
 ) -> list[Sink]:
     """The sinks the options ask for, each with the default blueprint."""
     blueprint = default_blueprint(scenario)
@@ -164,20 +235,17 @@ def sinks_for(
         port = options.grpc_port
 
         def spawn(stream: rr.RecordingStream) -> None:
-            rr.spawn(
-                port=port,
-                memory_limit=VIEWER_MEMORY_LIMIT,
-                hide_welcome_screen=True,
-                executable_path=viewer_executable(),
-                default_blueprint=blueprint,
-                recording=stream,
-            )
+            start_viewer(port)
+            url = f"rerun+http://127.0.0.1:{port}/proxy"
+            wait_listening(url, VIEWER_START_TIMEOUT_S)
+            stream.connect_grpc(url, default_blueprint=blueprint)
 
         sinks.append(Sink("viewer", spawn))
     if options.connect_viewer is not None:
         url = options.connect_viewer
 
         def connect(stream: rr.RecordingStream) -> None:
+            wait_listening(url, VIEWER_START_TIMEOUT_S)
             stream.connect_grpc(url, default_blueprint=blueprint)
 
         sinks.append(Sink(f"viewer {url}", connect))
@@ -191,7 +259,12 @@ def sinks_for(
                 server_memory_limit=WEB_SERVER_MEMORY_LIMIT,
             )
             rr.serve_web_viewer(web_port=web_port, open_browser=False, connect_to=grpc_url)
-            on_url(web_viewer_url(grpc_url, web_port))
+            on_url(
+                f"viz: web viewer at {web_viewer_url(grpc_url, web_port)}\n"
+                f"viz: from another machine, forward ports {web_port} and {grpc_port} "
+                f"(ssh -L {web_port}:localhost:{web_port} -L {grpc_port}:localhost:{grpc_port} "
+                "HOST) and open the same address"
+            )
 
         sinks.append(Sink("web viewer", serve))
     return sinks
@@ -201,8 +274,22 @@ class Pipeline:
     """Every sink of one run: submit each step once, then close."""
 
     def __init__(self, scenario: Scenario, sinks: list[Sink], recording_id: str) -> None:
-        self.sinks = sinks
-        self.workers = [SinkWorker(s, scenario, recording_id) for s in sinks]
+        # Streams are made here, and files opened here, before any viewer thread starts: while
+        # a viewer is being spawned the SDK makes every new stream wait (measured: 6 s).
+        self.sinks = sorted(sinks, key=lambda s: not s.is_file)
+        self.workers: list[SinkWorker] = []
+        streams = [new_stream(recording_id, file=s.is_file) for s in self.sinks]
+        for sink, stream in zip(self.sinks, streams, strict=True):
+            connected = False
+            if sink.is_file:
+                try:
+                    sink.connect(stream)
+                    connected = True
+                except Exception as exc:  # reported by the worker, which then only drains
+                    sink.stats.error = f"{type(exc).__name__}: {exc}"
+                    log.error("sink %s failed: %s", sink.name, sink.stats.error)
+                    sink.connect = _fail(exc)
+            self.workers.append(SinkWorker(sink, scenario, stream, connected=connected))
 
     def submit(self, telemetry: StepTelemetry) -> None:
         for worker in self.workers:
@@ -215,7 +302,7 @@ class Pipeline:
         time.sleep(timeout_s)
         return False
 
-    def close(self, *, file_timeout_s: float = 60.0, viewer_timeout_s: float = 3.0) -> bool:
+    def close(self, *, file_timeout_s: float = 60.0, viewer_timeout_s: float = 5.0) -> bool:
         """Finish every sink; True when all closed in time (files get the longer timeout)."""
         finished = True
         for worker in sorted(self.workers, key=lambda w: not w.sink.is_file):
