@@ -20,7 +20,13 @@ from typing import Any
 import numpy as np
 
 from scripts.cli import ProgressBar, add_scenario_arguments, fail, scenario_from_args
-from world.convergence import judge_run, scenario_reach_times, scenario_windows
+from world.convergence import (
+    THRESHOLD,
+    judge_run,
+    scenario_reach_times,
+    scenario_settled_max,
+    scenario_windows,
+)
 from world.record import RunRecord
 from world.scenario import Scenario, ScenarioError, scenario_from_dict, scenario_from_json
 
@@ -127,6 +133,10 @@ def run_row(case: str, record: RunRecord, done: TaskDone | None) -> dict[str, An
             float(v) if math.isfinite(v) else None
             for v in scenario_reach_times(scenario, record.error)
         ],
+        "settled_max": [
+            float(v) if math.isfinite(v) else None
+            for v in scenario_settled_max(scenario, record.error)
+        ],
         "wall_s": None if done is None else done.wall_s,
         "cpu_s": None if done is None else done.cpu_s,
     }
@@ -150,6 +160,13 @@ def case_summary(
         "E_T_min": float(e_t.min()),
         "E_T_max": float(e_t.max()),
         "converged": sum(row["converged"] for row in rows),
+        # Stricter: e(t) <= 0.05 everywhere once each phase has had SETTLE_S to form.
+        "held": sum(
+            all(v is not None and v <= THRESHOLD for v in row["settled_max"]) for row in rows
+        ),
+        "settled_max": [
+            _nanmax(v) for v in zip(*(row["settled_max"] for row in rows), strict=True)
+        ],
         "window_mean": float(np.mean([row["window_mean"] for row in rows])),
         "window_max": float(np.max([row["window_max"] for row in rows])),
         "final_error_mean": float(np.mean([row["final_error"] for row in rows])),
@@ -179,6 +196,8 @@ CSV_FIELDS = (
     "E_T_min",
     "E_T_max",
     "converged",
+    "held",
+    "settled_max",
     "window_mean",
     "window_max",
     "final_error_mean",
@@ -210,7 +229,10 @@ def write_summary(
         writer.writeheader()
         for row in cases:
             # A list per formation phase: one cell, values joined by ";".
-            writer.writerow({**row, "reach_s_mean": ";".join(f"{v}" for v in row["reach_s_mean"])})
+            lists = {
+                key: ";".join(f"{v}" for v in row[key]) for key in ("reach_s_mean", "settled_max")
+            }
+            writer.writerow({**row, **lists})
     return summary
 
 
@@ -258,18 +280,26 @@ def write_figures(out: Path, records: dict[str, list[RunRecord]]) -> list[Path]:
             title="CCPSO-MPC versus SQP-MPC",
             windows=windows,
             switch_times_s=switches,
+            zooms_s=[(0.0, 15.0), *((s - 3.0, s + 7.0) for s in switches)],
         )
         written.append(path)
     path = folder / "cases_error.png"
     figures.error_comparison_figure(
         [(c, *errors(c)) for c in records],
         path,
-        title="e(t) of every case",
+        title="e(t) of every case" + ("" if len(records) <= 3 else ": mean over runs"),
         windows=windows,
         switch_times_s=switches,
+        zooms_s=[(0.0, 15.0), *((s - 3.0, s + 7.0) for s in switches)],
+        show_max=len(records) <= 3,
     )
     written.append(path)
     return written
+
+
+def _nanmax(values: Sequence[float | None]) -> float | None:
+    finite = [v for v in values if v is not None]
+    return float(np.max(finite)) if finite else None
 
 
 def _nanmean(values: Sequence[float | None]) -> float | None:
@@ -479,7 +509,7 @@ def format_table(cases: list[dict[str, Any]]) -> str:
     """The summary as a fixed-width table for the terminal."""
     header = (
         f"{'case':<16} {'runs':>4} {'E_T mean':>9} {'std':>7} {'min':>7} {'max':>7} "
-        f"{'conv':>5} {'win mean':>9} {'win max':>8} {'reach s':>11} {'ms/step':>8} "
+        f"{'conv':>5} {'held':>5} {'win mean':>9} {'win max':>8} {'reach s':>11} {'ms/step':>8} "
         f"{'p99 ms':>7}"
     )
     lines = [header]
@@ -488,6 +518,7 @@ def format_table(cases: list[dict[str, Any]]) -> str:
         lines.append(
             f"{c['case']:<16} {c['runs']:>4} {c['E_T_mean']:>9.4f} {c['E_T_std']:>7.4f} "
             f"{c['E_T_min']:>7.4f} {c['E_T_max']:>7.4f} {c['converged']:>2}/{c['runs']:<2} "
+            f"{c['held']:>2}/{c['runs']:<2} "
             f"{c['window_mean']:>9.4f} {c['window_max']:>8.4f} {reach:>11} "
             f"{c['compute_ms_mean']:>8.2f} {c['compute_ms_p99']:>7.2f}"
         )

@@ -13,7 +13,13 @@ import numpy as np
 import pytest
 
 from scripts import experiment
-from world.convergence import judge_error, judged_windows, reach_times, scenario_windows
+from world.convergence import (
+    judge_error,
+    judged_windows,
+    reach_times,
+    scenario_settled_max,
+    scenario_windows,
+)
 from world.errors import error_norm, performance_index, robot_errors
 from world.record import RunRecord
 from world.scenario import default_scenario
@@ -94,6 +100,9 @@ def test_tiny_campaign_summary_is_what_its_records_say(tmp_path: Path) -> None:
         assert row["E_T_min"] == pytest.approx(e_t.min(), rel=1e-12)
         assert row["E_T_max"] == pytest.approx(e_t.max(), rel=1e-12)
         assert row["converged"] == converged
+        # Settled after 10 s: of a 10 s run only its last sample is judged so.
+        assert row["held"] == sum(bool(e[-1] <= 0.05) for e in errors)
+        assert row["settled_max"][0] == pytest.approx(max(e[-1] for e in errors), rel=1e-12)
         assert row["window_mean"] == pytest.approx(np.mean([e.mean() for e in tail]), rel=1e-12)
         assert row["window_max"] == pytest.approx(max(e.max() for e in tail), rel=1e-12)
         assert row["compute_ms_mean"] == pytest.approx(compute_ms.mean(), rel=1e-9)
@@ -211,3 +220,12 @@ def test_reach_times_count_from_each_phase_start() -> None:
     error[250:] = 0.2  # never again after the switch
     assert np.isnan(reach_times(t, error, [0.0, 50.0])[1])
     assert np.isnan(reach_times(t, error, [120.0])[0])  # a phase after the run
+
+
+def test_settled_max_looks_from_10_s_after_each_start_to_t_before_the_next() -> None:
+    error = np.full(501, 0.01)
+    error[49] = 0.9  # 9.8 s: still forming
+    error[260] = 0.07  # 52 s: within 10 s of the switch
+    error[241] = 0.5  # 48.2 s: within T of the switch
+    error[300] = 0.06  # 60 s: should have held by then
+    np.testing.assert_allclose(scenario_settled_max(default_scenario(), error), [0.01, 0.06])

@@ -120,13 +120,39 @@ def error_comparison_figure(
     title: str,
     windows: np.ndarray | None = None,
     switch_times_s: Sequence[float] = (),
+    zooms_s: Sequence[tuple[float, float]] = (),
+    show_max: bool = True,
 ) -> None:
     """Fig. 5 and the design-choice figure: mean e(t) (solid) and max (dashed) per case.
 
-    series: (label, t_s (T,), errors (R, T)) per case, drawn on one log axis.
+    series: (label, t_s (T,), errors (R, T)) per case, drawn on one log axis; zooms_s: time
+    spans (start_s, end_s) drawn again below, each in a panel of its own; show_max False
+    draws the means only (for many cases).
     """
-    fig = Figure(figsize=(8.0, 4.6), dpi=_DPI, layout="constrained")
-    ax = fig.subplots()
+    height = 4.6 + (2.6 if zooms_s else 0.0)
+    fig = Figure(figsize=(8.0, height), dpi=_DPI, layout="constrained")
+    if zooms_s:
+        grid = fig.add_gridspec(2, len(zooms_s), height_ratios=(1.6, 1.0))
+        ax = fig.add_subplot(grid[0, :])
+        zoom_axes = [fig.add_subplot(grid[1, i]) for i in range(len(zooms_s))]
+    else:
+        ax = fig.subplots()
+        zoom_axes = []
+    for target in [ax, *zoom_axes]:
+        _draw_series(target, series, show_max)
+        _decorate_error_axes(target, windows, switch_times_s)
+        target.set_ylabel("e(t)")
+    for target, (start, end) in zip(zoom_axes, zooms_s, strict=True):
+        target.set_xlim(start, end)
+        target.set_title(f"zoom: {start:g}-{end:g} s", fontsize=9)
+    ax.set_title(title)
+    ax.legend(loc="upper right", fontsize=8, ncol=2 if len(series) > 3 else 1)
+    fig.savefig(path)
+
+
+def _draw_series(
+    ax: Axes, series: Sequence[tuple[str, np.ndarray, np.ndarray]], show_max: bool
+) -> None:
     for i, (label, t, errors) in enumerate(series):
         colour = f"C{i}"
         if np.all(errors == errors[0]):  # a deterministic optimiser: every seed gives this run
@@ -138,6 +164,15 @@ def error_comparison_figure(
                 label=f"{label} (n = {len(errors)}, identical)",
             )
             continue
+        if not show_max:
+            ax.plot(
+                t,
+                _floor(errors.mean(axis=0)),
+                color=colour,
+                lw=1.2,
+                label=f"{label} (n = {len(errors)})",
+            )
+            continue
         ax.plot(t, _floor(errors.mean(axis=0)), color=colour, lw=1.4, label=f"{label}: mean")
         ax.plot(
             t,
@@ -147,11 +182,6 @@ def error_comparison_figure(
             ls="--",
             label=f"{label}: max (n = {len(errors)})",
         )
-    _decorate_error_axes(ax, windows, switch_times_s)
-    ax.set_ylabel("e(t)")
-    ax.set_title(title)
-    ax.legend(loc="upper right", fontsize=8, ncol=2 if len(series) > 3 else 1)
-    fig.savefig(path)
 
 
 def _decorate_error_axes(

@@ -106,3 +106,29 @@ def scenario_reach_times(
     t_s = np.arange(len(error)) * scenario.run.dt_s
     starts = [p.start_s for p in scenario.formation if p.start_s < t_s[-1]]
     return reach_times(t_s, error, starts, threshold)
+
+
+SETTLE_S = 10.0
+
+
+def settled_max(
+    t_s: np.ndarray, error: np.ndarray, starts_s: Sequence[float], ends_s: Sequence[float]
+) -> np.ndarray:
+    """A stricter look than the windows: max e(t) over [start + SETTLE_S, end] of each phase
+    (P,), i.e. everywhere once a phase has had SETTLE_S to form. NaN for an empty span."""
+    out = np.full(len(starts_s), np.nan)
+    for i, (start, end) in enumerate(zip(starts_s, ends_s, strict=True)):
+        span = (t_s >= start + SETTLE_S - _TIME_SLACK_S) & (t_s <= end + _TIME_SLACK_S)
+        if span.any():
+            out[i] = error[span].max()
+    return out
+
+
+def scenario_settled_max(scenario: Scenario, error: np.ndarray) -> np.ndarray:
+    """settled_max for each phase that starts in the run; a phase ends one horizon T before
+    the next switch (the controller sees it coming), the last one at the end of the run."""
+    t_s = np.arange(len(error)) * scenario.run.dt_s
+    horizon_s = scenario.mpc.horizon_steps * scenario.run.dt_s
+    starts = [p.start_s for p in scenario.formation if p.start_s < t_s[-1]]
+    ends = [min(nxt - horizon_s, t_s[-1]) for nxt in [*starts[1:], t_s[-1] + horizon_s]]
+    return settled_max(t_s, error, starts, ends)
