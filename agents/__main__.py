@@ -27,6 +27,29 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--startup-timeout", type=float, default=60.0, help="seconds to wait for the run"
     )
+    parser.add_argument(
+        "--mode",
+        choices=("lockstep", "realtime"),
+        default="lockstep",
+        help="the world's mode: realtime stops generations at each step's deadline",
+    )
+    parser.add_argument(
+        "--margin",
+        type=float,
+        default=0.03,
+        metavar="SECONDS",
+        help="realtime: stop this long before the next tick (default: %(default)s)",
+    )
+    parser.add_argument(
+        "--round-budget",
+        type=float,
+        metavar="SECONDS",
+        help="longest wait for a neighbour's best in a round (default: 0.01 in realtime or "
+        "with faults, else unbounded while the neighbour is alive)",
+    )
+    parser.add_argument(
+        "--rejoin", action="store_true", help="a restart: do not wait for dead neighbours"
+    )
     add_session_arguments(parser, listen_default=None, peer_default=DEFAULT_ENDPOINT)
     return parser
 
@@ -39,6 +62,10 @@ def main(argv: list[str] | None = None) -> int:
             raise WireError(f"--robot: must be >= 0, got {args.robot}")
         if args.startup_timeout <= 0:
             raise WireError(f"--startup-timeout: must be > 0, got {args.startup_timeout}")
+        if not 0 <= args.margin < 10:
+            raise WireError(f"--margin: must be in [0, 10) seconds, got {args.margin}")
+        if args.round_budget is not None and not 0 <= args.round_budget <= 60:
+            raise WireError(f"--round-budget: must be in [0, 60] seconds, got {args.round_budget}")
         keys = KeySpace(args.run_id, args.prefix)
         config = config_from_args(
             args,
@@ -49,10 +76,24 @@ def main(argv: list[str] | None = None) -> int:
     except WireError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    from agents.process import run_agent  # after the checks: bad input fails fast
+    from agents.process import AgentOptions, run_agent  # after the checks: bad input fails fast
 
+    options = AgentOptions(
+        mode=args.mode,
+        margin_s=args.margin,
+        round_budget_s=args.round_budget,
+        world_grace_s=2 * args.lease + 1.0,  # the world's token may blink while a link heals
+        rejoin=args.rejoin,
+    )
     stop = StopFlag().install()
-    return run_agent(keys, args.robot, config, startup_timeout_s=args.startup_timeout, stop=stop)
+    return run_agent(
+        keys,
+        args.robot,
+        config,
+        startup_timeout_s=args.startup_timeout,
+        stop=stop,
+        options=options,
+    )
 
 
 if __name__ == "__main__":

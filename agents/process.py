@@ -11,10 +11,13 @@ its report (input and record fields) to the world.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
+import threading
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 import zenoh
@@ -40,6 +43,7 @@ from world.wire import (
     DropCounter,
     KeySpace,
     Limits,
+    StateMessage,
     StepReport,
     WireError,
     decode_best,
@@ -51,15 +55,47 @@ from world.wire import (
 
 log = logging.getLogger("agent")
 
+# Realtime: the report must be at the world before its tick; this covers finishing the step,
+# encoding and sending the report, and scheduling noise on a loaded machine.
+DEFAULT_MARGIN_S = 0.03
+# A round waits this long for a neighbour's best (realtime, or lockstep with faults).
+DEFAULT_ROUND_BUDGET_S = 0.01
+GENERATION_SAFETY = 1.5
+REJOIN_WAIT_S = 1.0
+FAULT_STREAM = 0xFA17  # spawn key of the fault-injection stream, beside the robot's own
+
 
 class RobotIndexError(Exception):
     """The robot index is not one of the run's robots."""
 
 
+class ResyncError(Exception):
+    """This robot's state for a later step arrived mid-step (it froze, or overran its
+    deadline, and the world went on): abandon the step and join the newest one."""
+
+
+@dataclass(frozen=True)
+class AgentOptions:
+    """How an agent keeps time.
+
+    mode: "lockstep" (full L generations, rounds wait for every live roster neighbour) or
+    "realtime" (stop before deadline = arrival of the step's state + dt - margin_s);
+    round_budget_s: the longest a round waits for a neighbour's best before it uses the
+    latest it has (None: wait while the neighbour is alive; lockstep without faults only);
+    world_grace_s: how long the world's token may be gone (a link lost and coming back)
+    before this agent gives up; rejoin: a restarted agent, whose neighbours may be dead.
+    """
+
+    mode: str = "lockstep"
+    margin_s: float = DEFAULT_MARGIN_S
+    round_budget_s: float | None = None
+    world_grace_s: float = 3.0
+    rejoin: bool = False
+
+
 class Mailbox:
-    """What robot j has received for its current window: step k's states and the neighbours'
-    plans of exchange numbers l and l + 1 (a neighbour can be one number ahead, never more:
-    its number l + 1 needs this robot's l)."""
+    """What robot j has received: the states of its current step (and later ones), its
+    neighbours' bests of the current step, and each neighbour's newest best of any step."""
 
     def __init__(
         self,
@@ -71,6 +107,7 @@ class Mailbox:
         presence: Presence,
         drops: DropCounter,
         stop: StopFlag,
+        options: AgentOptions | None = None,
     ) -> None:
         self.robot = robot
         self.neighbors = scenario.neighbors[robot]
@@ -80,76 +117,204 @@ class Mailbox:
         self.presence = presence
         self.drops = drops
         self.stop = stop
+        self.options = options or AgentOptions()
         self.nbr_index, self.nbr_weight = scenario.neighbor_table()
+        self.dt_s = scenario.run.dt_s
         self.step = 0
         self.number = 0
-        self.finishing = False  # past the last step: neighbours may leave
-        self.states: dict[int, np.ndarray] = {}
+        self.in_step = False  # between the step's states and its report
+        self.state_msgs: dict[int, dict[int, StateMessage]] = {}
+        self.arrival: dict[int, float] = {}  # step -> when this robot's own state came
+        self.known_states: dict[int, np.ndarray] = {}
+        self.roster: np.ndarray | None = None
         self.bests: dict[tuple[int, int], np.ndarray] = {}
+        self.newest: dict[int, tuple[int, int, np.ndarray]] = {}  # i -> (k, l, plan)
+        self.next_bests: list[tuple[int, int, np.ndarray]] = []  # (l, i, plan) of step + 1
+        self.stale = 0  # neighbour bests used from an earlier number than asked for, this step
+        self.ignored_stale = 0  # messages of steps already past (a late or resumed sender)
+        self.deadline: float | None = None
+        self.world_gone_at: float | None = None
 
-    def wait_for(self, done: Callable[[], bool]) -> None:
+    @property
+    def open_window(self) -> bool:
+        """Any exchange number of the step is accepted (rounds that may time out)."""
+        return self.options.round_budget_s is not None or self.options.mode == "realtime"
+
+    def wait_for(self, done: Callable[[], bool], until: float | None = None) -> bool:
+        """Handle events until done() (True) or `until` passes (False)."""
         while not done():
-            event = self.inbox.get(self.stop)
+            if self.in_step and any(
+                k > self.step for k, got in self.state_msgs.items() if self.robot in got
+            ):
+                raise ResyncError
+            if self.world_gone_at is not None:
+                gone_s = time.perf_counter() - self.world_gone_at
+                if gone_s > self.options.world_grace_s:
+                    raise RunFailedError(f"the world left the run during step {self.step}")
+            wake = until
+            if self.world_gone_at is not None:
+                grace_end = self.world_gone_at + self.options.world_grace_s + 0.01
+                wake = grace_end if wake is None else min(wake, grace_end)
+            event = self.inbox.get(self.stop, wake)
             if event is not None:
                 self.handle(event)
+            elif until is not None and time.perf_counter() >= until:
+                return done()
+        return True
+
+    def begin_step(self) -> StateMessage:
+        """Wait for this robot's state of the current step or a later one (the newest wins:
+        a robot that fell behind joins the world's present step)."""
+        self.wait_for(lambda: any(self.robot in got for got in self.state_msgs.values()))
+        k = max(k for k, got in self.state_msgs.items() if self.robot in got)
+        for old in [s for s in self.state_msgs if s < k]:
+            del self.state_msgs[old]
+        if k != self.step:
+            self.step = k
+            self.bests = {}
+        own = self.state_msgs[k][self.robot]
+        self.roster = own.roster
+        self.deadline = None
+        if self.options.mode == "realtime":
+            dt_s = self.dt_s
+            self.deadline = self.arrival.get(k, time.perf_counter()) + dt_s - self.options.margin_s
+        return own
 
     def wait_states(self, robots: tuple[int, ...]) -> np.ndarray:
-        """(M, 3) true states at t_k: the rows of `robots` known, the others NaN."""
-        self.wait_for(lambda: all(j in self.states for j in robots))
+        """(M, 3) true states at t_k: the rows of `robots` known, the others NaN. Realtime: a
+        neighbour's state not in within a round budget is its last known one."""
+        got = self.state_msgs.setdefault(self.step, {})
+        until = None
+        if self.options.mode == "realtime":
+            until = time.perf_counter() + (self.options.round_budget_s or 0.0)
+        self.wait_for(lambda: all(j in got for j in robots), until)
         states = np.full((self.limits.robots, 3), np.nan)
         for j in robots:
-            states[j] = self.states[j]
+            if j in got:
+                states[j] = got[j].state
+            elif j in self.known_states:
+                states[j] = self.known_states[j]
+            else:  # never heard of: wait, it comes with every step
+                self.wait_for(lambda j=j: j in got)
+                states[j] = got[j].state
         return states
+
+    def participants(self) -> list[int]:
+        """The neighbours whose bests this step's rounds wait for."""
+        return [
+            i
+            for i in self.neighbors
+            if (self.roster is None or self.roster[i]) and i in self.presence.alive
+        ]
 
     def exchange(self, publish: Callable[[int, np.ndarray], None]) -> Exchange:
         """The controller's exchange for this robot alone (batch B = 1)."""
         nbr_index, nbr_weight = self.nbr_index[self.robot], self.nbr_weight[self.robot]
         width = len(nbr_index)
+        budget_s = self.options.round_budget_s
 
         def exchange(number: int, plans: np.ndarray) -> np.ndarray:
             self.number = number
             publish(number, plans[0])
-            self.wait_for(lambda: all((number, i) in self.bests for i in self.neighbors))
+            until = None
+            if budget_s is not None:
+                until = time.perf_counter() + budget_s
+            if self.deadline is not None:
+                until = self.deadline if until is None else min(until, self.deadline)
+            self.wait_for(
+                lambda: all((number, i) in self.bests for i in self.participants()), until
+            )
             out = np.zeros((1, width, *plans.shape[1:]))
             for slot in range(width):
                 if nbr_weight[slot] > 0:  # padding slots stay zero
-                    out[0, slot] = self.bests.pop((number, int(nbr_index[slot])))
+                    out[0, slot] = self._plan_of(int(nbr_index[slot]), number)
             self.number = number + 1
             return out
 
         return exchange
 
+    def _plan_of(self, i: int, number: int) -> np.ndarray:
+        """Neighbour i's plan of `number`, or the newest it has: of this step (stale), or the
+        tail of an earlier step's, shifted as the world shifts a silent robot's plan."""
+        plan = self.bests.pop((number, i), None)
+        if plan is not None:
+            return plan
+        self.stale += 1
+        newest = self.newest.get(i)
+        if newest is None:
+            return np.zeros((self.limits.horizon_steps, 2))
+        k, _, plan = newest
+        if k == self.step:
+            return plan
+        shifted = np.zeros_like(plan)
+        age = self.step - k
+        if age < len(plan):
+            shifted[: len(plan) - age] = plan[age:]
+        return shifted
+
     def next_step(self) -> None:
+        self.state_msgs.pop(self.step, None)
+        self.arrival.pop(self.step, None)
         self.step += 1
         self.number = 0
-        self.states.clear()
-        self.bests.clear()
+        self.stale = 0
+        self.in_step = False
+        self.bests = {(number, i): plan for number, i, plan in self.next_bests}
+        self.next_bests = []
 
     def handle(self, event: Event) -> None:
         kind, tag, value = event
         if kind == "presence":
             left = self.presence.update(tag, value)
-            neighbour = left in {f"robot {i}" for i in self.neighbors}
-            if left == "world" or (neighbour and not self.finishing):
-                raise RunFailedError(f"{left} left the run during step {self.step}")
+            if left == "world":
+                self.world_gone_at = time.perf_counter()
+            elif self.presence.world:
+                self.world_gone_at = None
+            if left is not None and left != "world":
+                log.info("%s left the run during step %d", left, self.step)
             return
         what, sender = tag
         key = self.keys.state(sender) if what == "state" else self.keys.best(sender)
         try:
             if what == "state":
-                msg = decode_state(value, robot=sender, limits=self.limits, step=self.step)
-                if sender in self.states:
-                    raise WireError(f"a second state for step {self.step}")
-                self.states[sender] = msg.state
-            else:
-                numbers = range(self.number, self.number + 2)
-                best = decode_best(
-                    value, robot=sender, limits=self.limits, step=self.step, numbers=numbers
+                msg = decode_state(
+                    value, robot=sender, limits=self.limits, step=self.step, later=True
                 )
+                got = self.state_msgs.setdefault(msg.k, {})
+                if sender in got:
+                    raise WireError(f"a second state for step {msg.k}")
+                got[sender] = msg
+                self.known_states[sender] = msg.state
+                if sender == self.robot:
+                    self.arrival[msg.k] = time.perf_counter()
+            else:
+                window = self.open_window
+                numbers = (
+                    range(0, self.limits.generations + 1)
+                    if window
+                    else range(self.number, self.number + 2)
+                )
+                best = decode_best(
+                    value,
+                    robot=sender,
+                    limits=self.limits,
+                    step=self.step,
+                    numbers=numbers,
+                    ahead=1 if window else 0,
+                )
+                seen = self.newest.get(sender)
+                if seen is None or (best.k, best.number) > seen[:2]:
+                    self.newest[sender] = (best.k, best.number, best.plan)
+                if best.k > self.step:
+                    self.next_bests.append((best.number, sender, best.plan))
+                    return
                 if (best.number, sender) in self.bests:
                     raise WireError(f"a second best of number {best.number}")
-                self.bests[(best.number, sender)] = best.plan
+                if best.number >= self.number:
+                    self.bests[(best.number, sender)] = best.plan
         except WireError as exc:
+            if str(exc).startswith("stale: step"):
+                self.ignored_stale += 1  # sent before its sender knew the step was over
             self.drops.drop(key, exc)
 
 
@@ -170,7 +335,13 @@ def fetch_scenario(
 
 
 def run_agent(
-    keys: KeySpace, robot: int, config: zenoh.Config, *, startup_timeout_s: float, stop: StopFlag
+    keys: KeySpace,
+    robot: int,
+    config: zenoh.Config,
+    *,
+    startup_timeout_s: float,
+    stop: StopFlag,
+    options: AgentOptions | None = None,
 ) -> int:
     """Run robot `robot` of the run until its end or a signal; the exit code."""
     try:
@@ -180,7 +351,7 @@ def run_agent(
         return EXIT_FAILED
     try:
         with session:
-            _run(session, keys, robot, startup_timeout_s, stop)
+            _run(session, keys, robot, startup_timeout_s, stop, options or AgentOptions())
     except StopRequestedError as exc:
         log.warning("stopped by %s", exc)
         return EXIT_STOPPED
@@ -193,8 +364,53 @@ def run_agent(
     return EXIT_OK
 
 
+class FaultyPublisher:
+    """Publishes this robot's bests, dropping or delaying a seeded fraction of them (the
+    scenario's [faults]); the counts go into every report."""
+
+    def __init__(self, publisher: zenoh.Publisher, scenario: Scenario, robot: int) -> None:
+        self.publisher = publisher
+        self.faults = scenario.faults
+        self.active = self.faults.drop_best_fraction + self.faults.delay_best_fraction > 0
+        # Its own stream: the robot's optimiser stream is the same with or without faults.
+        self.rng = np.random.default_rng(
+            np.random.SeedSequence(scenario.run.seed, spawn_key=(robot, FAULT_STREAM))
+        )
+        self.drops = 0
+        self.delays = 0
+        self.timers: list[threading.Timer] = []
+
+    def put(self, payload: bytes) -> None:
+        if self.active:
+            draw = self.rng.random()
+            if draw < self.faults.drop_best_fraction:
+                self.drops += 1
+                return
+            if draw < self.faults.drop_best_fraction + self.faults.delay_best_fraction:
+                self.delays += 1
+                timer = threading.Timer(self.faults.delay_s, self._late_put, (payload,))
+                timer.daemon = True
+                timer.start()
+                self.timers = [t for t in self.timers if t.is_alive()] + [timer]
+                return
+        self.publisher.put(payload)
+
+    def _late_put(self, payload: bytes) -> None:
+        with contextlib.suppress(zenoh.ZError):
+            self.publisher.put(payload)
+
+    def close(self) -> None:
+        for timer in self.timers:
+            timer.cancel()
+
+
 def _run(
-    session: zenoh.Session, keys: KeySpace, robot: int, startup_timeout_s: float, stop: StopFlag
+    session: zenoh.Session,
+    keys: KeySpace,
+    robot: int,
+    startup_timeout_s: float,
+    stop: StopFlag,
+    options: AgentOptions,
 ) -> None:
     inbox, presence, drops = Inbox(), Presence(keys), DropCounter(log)
     deadline = time.perf_counter() + startup_timeout_s
@@ -210,6 +426,11 @@ def _run(
     if not 0 <= robot < scenario.robot_count:
         last = scenario.robot_count - 1
         raise RobotIndexError(f"--robot: run {keys.run_id!r} has robots 0..{last}, got {robot}")
+    if options.round_budget_s is None and (
+        options.mode == "realtime"
+        or scenario.faults.drop_best_fraction + scenario.faults.delay_best_fraction > 0
+    ):
+        options = dataclasses.replace(options, round_budget_s=DEFAULT_ROUND_BUDGET_S)
 
     mailbox = Mailbox(
         robot=robot,
@@ -219,6 +440,7 @@ def _run(
         presence=presence,
         drops=drops,
         stop=stop,
+        options=options,
     )
     neighbors = scenario.neighbors[robot]
     known = (robot, *neighbors)
@@ -226,25 +448,30 @@ def _run(
         session.declare_subscriber(keys.state(j), inbox.on_sample(("state", j))) for j in known
     ] + [session.declare_subscriber(keys.best(i), inbox.on_sample(("best", i))) for i in neighbors]
     block = zenoh.CongestionControl.BLOCK
-    best_pub = session.declare_publisher(keys.best(robot), congestion_control=block, express=True)
+    best_pub = FaultyPublisher(
+        session.declare_publisher(keys.best(robot), congestion_control=block, express=True),
+        scenario,
+        robot,
+    )
     report_pub = session.declare_publisher(
         keys.report(robot), congestion_control=block, express=True
     )
     alive = session.liveliness().declare_token(keys.alive_robot(robot))
-    while not all(i in presence.alive for i in neighbors):
-        event = inbox.get(stop, deadline)
-        if event is None:
-            missing = sorted(set(neighbors) - presence.alive)
-            raise RunFailedError(f"neighbours {missing} not alive after {startup_timeout_s:g} s")
-        mailbox.handle(event)
+    # A restarted robot's neighbours may be dead: it waits for them only briefly.
+    until = time.perf_counter() + REJOIN_WAIT_S if options.rejoin else deadline
+    done = mailbox.wait_for(lambda: all(i in presence.alive for i in neighbors), until)
+    if not done and not options.rejoin:
+        missing = sorted(set(neighbors) - presence.alive)
+        raise RunFailedError(f"neighbours {missing} not alive after {startup_timeout_s:g} s")
     warm_up(scenario, robot)
     ready = session.liveliness().declare_token(keys.ready_robot(robot))
     try:
         _steps(scenario, robot, mailbox, best_pub, report_pub)
     finally:
+        best_pub.close()
         if drops.total:
             log.warning("%s", drops.summary())
-        for entity in (ready, alive, best_pub, report_pub, *subscribers, watch):
+        for entity in (ready, alive, best_pub.publisher, report_pub, *subscribers, watch):
             entity.undeclare()
 
 
@@ -252,26 +479,94 @@ def _steps(
     scenario: Scenario,
     robot: int,
     mailbox: Mailbox,
-    best_pub: zenoh.Publisher,
+    best_pub: FaultyPublisher,
     report_pub: zenoh.Publisher,
 ) -> None:
+    """Steps as the world's states come: the roster says whether to compute one; a state of a
+    later step mid-step means the world went on without this robot (it joins the newest)."""
     known = (robot, *scenario.neighbors[robot])
-    previous = np.zeros((1, scenario.mpc.horizon_steps, 2))
+    horizon = scenario.mpc.horizon_steps
+    previous = np.zeros((1, horizon, 2))
+    previous_step = -1
     rngs = [robot_rng(scenario.run.seed, robot)]
-    for k in range(scenario.step_count):
-        states = mailbox.wait_states(known)
-        problem = step_problem(scenario, k, states, (robot,))
+    realtime = mailbox.options.mode == "realtime"
+    while True:
+        own = mailbox.begin_step()
+        k = own.k
+        if k >= scenario.step_count:
+            return  # the states at t_K: the world has applied the last step
+        if own.roster is not None and not own.roster[robot]:
+            mailbox.next_step()  # not (yet) waited for: rejoin at a later step
+            continue
+        mailbox.in_step = True
+        if previous_step >= 0 and k - previous_step > 1:  # missed steps: the world ran the tail
+            age = k - previous_step - 1
+            shifted = np.zeros_like(previous)
+            if age < horizon:
+                shifted[:, : horizon - age] = previous[:, age:]
+            previous = shifted
+        try:
+            states = mailbox.wait_states(known)
+            problem = step_problem(scenario, k, states, (robot,))
 
-        def publish(number: int, plan: np.ndarray, k: int = k) -> None:
-            best_pub.put(encode_best(k, number, robot, plan))
+            def publish(number: int, plan: np.ndarray, k: int = k) -> None:
+                best_pub.put(encode_best(k, number, robot, plan))
 
-        timing = StepTiming()
-        result = _solve(scenario, problem, previous, rngs, mailbox.exchange(publish), timing)
-        previous = result.plan
-        report_pub.put(encode_report(_report(k, robot, result, timing, mailbox.drops.total)))
+            timing = StepTiming()
+            clock = GenerationClock(mailbox.deadline) if realtime else None
+            exchange = mailbox.exchange(publish)
+            if clock is not None:
+                exchange = clock.timed(exchange)
+            result = _solve(
+                scenario,
+                problem,
+                previous,
+                rngs,
+                exchange,
+                timing,
+                None if clock is None else clock.stop_early,
+            )
+        except ResyncError:
+            log.warning("step %d abandoned: the world is at a later step", k)
+            continue
+        previous, previous_step = result.plan, k
+        met = mailbox.deadline is None or time.perf_counter() <= mailbox.deadline
+        report = _report(k, robot, result, timing, mailbox.drops.total)
+        report = dataclasses.replace(
+            report,
+            deadline_met=met,
+            stale_bests=mailbox.stale,
+            injected_drops=best_pub.drops,
+            injected_delays=best_pub.delays,
+        )
+        report_pub.put(encode_report(report))
         mailbox.next_step()
-    mailbox.finishing = True
-    mailbox.wait_states((robot,))  # the states at t_K: the world has applied the last step
+
+
+class GenerationClock:
+    """The anytime stop: no generation starts that would not end before the deadline (its
+    cost estimated from the slowest generation of the step so far, with a safety factor)."""
+
+    def __init__(self, deadline: float | None) -> None:
+        self.deadline = deadline
+        self.last = time.perf_counter()
+        self.slowest_s = 0.0
+
+    def timed(self, exchange: Exchange) -> Exchange:
+        def timed_exchange(number: int, plans: np.ndarray) -> np.ndarray:
+            out = exchange(number, plans)
+            now = time.perf_counter()
+            if number > 0:
+                self.slowest_s = max(self.slowest_s, now - self.last)
+            self.last = now
+            return out
+
+        return timed_exchange
+
+    def stop_early(self, generation: int) -> bool:
+        if self.deadline is None:
+            return False
+        return time.perf_counter() + GENERATION_SAFETY * self.slowest_s > self.deadline
 
 
 def warm_up(scenario: Scenario, robot: int) -> None:
@@ -298,13 +593,16 @@ def _solve(
     rngs: list[np.random.Generator],
     exchange: Exchange,
     timing: StepTiming,
+    stop_early: Callable[[int], bool] | None = None,
 ) -> StepResult:
     """CCPSO or the SQP baseline, as the scenario says (the same dispatch as in-process)."""
     if scenario.mpc.optimizer == "sqp":
         from agents.sqp import solve_step_sqp  # SciPy only where the baseline runs
 
         return solve_step_sqp(scenario, problem, previous, exchange, timing=timing)
-    return solve_step(scenario, problem, previous, rngs, exchange, timing=timing)
+    return solve_step(
+        scenario, problem, previous, rngs, exchange, stop_early=stop_early, timing=timing
+    )
 
 
 def _report(k: int, robot: int, result: StepResult, timing: StepTiming, dropped: int) -> StepReport:

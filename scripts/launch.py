@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import os
 import queue
 import signal
@@ -29,6 +30,7 @@ import zenoh
 from scripts.cli import ProgressBar, add_scenario_arguments, fail, scenario_from_args
 from world.record import RunRecord
 from world.runtime import (
+    DEFAULT_LEASE_S,
     DEFAULT_PREFIX,
     EXIT_FAILED,
     EXIT_OK,
@@ -36,14 +38,16 @@ from world.runtime import (
     Presence,
     StopFlag,
     check_endpoint,
+    check_lease,
     session_config,
 )
-from world.scenario import Scenario
+from world.scenario import Scenario, ScenarioError, check_faults
 from world.wire import KeySpace, Limits, WireError, decode_telemetry, new_run_id
 
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
 # SIGINT/SIGTERM to the launcher: every process gone within this, SIGKILL after it.
 STOP_GRACE_S = 4.5
+MAX_RESTARTS = 10
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -82,7 +86,60 @@ def build_parser() -> argparse.ArgumentParser:
         default=60.0,
         help="seconds for every process to be ready (default: %(default)s)",
     )
+    group.add_argument(
+        "--mode",
+        choices=("lockstep", "realtime"),
+        default="lockstep",
+        help="lockstep: a step when every live robot has reported (deterministic); realtime: "
+        "the world ticks every dt, agents stop at the deadline (default: %(default)s)",
+    )
+    group.add_argument(
+        "--lease",
+        type=float,
+        default=DEFAULT_LEASE_S,
+        metavar="SECONDS",
+        help="a silent (frozen) process counts as gone after this (default: %(default)s)",
+    )
+    group.add_argument(
+        "--margin", type=float, metavar="SECONDS", help="realtime: agents stop this early"
+    )
+    group.add_argument(
+        "--round-budget",
+        type=float,
+        metavar="SECONDS",
+        help="longest wait for a neighbour's best in a round (see python -m agents --help)",
+    )
+    group.add_argument(
+        "--restart",
+        action="store_true",
+        help="restart an agent that dies; it rejoins at the world's current step",
+    )
+    faults = parser.add_argument_group("fault injection (override the scenario's [faults])")
+    faults.add_argument("--drop-best", type=float, metavar="FRACTION", help="drop_best_fraction")
+    faults.add_argument("--delay-best", type=float, metavar="FRACTION", help="delay_best_fraction")
+    faults.add_argument("--delay-s", type=float, metavar="SECONDS", help="delay_s")
     return parser
+
+
+def with_fault_args(scenario: Scenario, args: argparse.Namespace) -> Scenario:
+    """The scenario with the launcher's fault flags applied (validated like a file's)."""
+    changes = {
+        key: value
+        for key, value in (
+            ("drop_best_fraction", args.drop_best),
+            ("delay_best_fraction", args.delay_best),
+            ("delay_s", args.delay_s),
+        )
+        if value is not None
+    }
+    if not changes:
+        return scenario
+    faults = dataclasses.replace(scenario.faults, **changes)
+    try:
+        check_faults(faults)
+    except ScenarioError as exc:
+        fail(str(exc))
+    return dataclasses.replace(scenario, faults=faults)
 
 
 def summary(scenario: Scenario, record: RunRecord, wall_s: float) -> str:
@@ -102,9 +159,26 @@ def summary(scenario: Scenario, record: RunRecord, wall_s: float) -> str:
     return "\n".join(lines)
 
 
+def realtime_summary(record: RunRecord) -> str:
+    """Deadlines and generations of a run (per robot-step), the fault counters."""
+    gens = record.generations[~record.input_missing]
+    lines = [
+        f"deadlines met {100 * record.deadline_met.mean():.1f} % of robot-steps, "
+        f"inputs missing {int(record.input_missing.sum())}",
+        f"generations   mean {gens.mean() if gens.size else 0:.1f}, "
+        f"min {gens.min() if gens.size else 0} per robot-step",
+        f"stale bests   {int(record.stale_bests.sum())}, world tick late max "
+        f"{1000 * float(record.tick_late_s.max(initial=0.0)):.1f} ms",
+        f"faults        {int(record.injected_drops.sum())} bests dropped, "
+        f"{int(record.injected_delays.sum())} delayed; {int(record.dropped_messages)} "
+        "bad or stale payloads ignored",
+    ]
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    scenario = scenario_from_args(args)
+    scenario = with_fault_args(scenario_from_args(args), args)
     if not args.out.parent.exists():
         fail(f"--out: folder {str(args.out.parent)!r} does not exist")
     if args.transport == "inproc":
@@ -113,10 +187,25 @@ def main(argv: list[str] | None = None) -> int:
         fail(f"--startup-timeout: must be > 0, got {args.startup_timeout}")
     try:
         keys = KeySpace(args.run_id or new_run_id(), args.prefix)
-        network = Network.from_args(args)
+        network = Network.from_args(args, lease_s=check_lease(args.lease))
     except WireError as exc:
         fail(str(exc))
-    return run_distributed(scenario, keys, network, args.out, args.startup_timeout)
+    timing = ["--mode", args.mode, "--lease", f"{args.lease:g}"]
+    agent_timing = list(timing)
+    if args.margin is not None:
+        agent_timing += ["--margin", f"{args.margin:g}"]
+    if args.round_budget is not None:
+        agent_timing += ["--round-budget", f"{args.round_budget:g}"]
+    return run_distributed(
+        scenario,
+        keys,
+        network,
+        args.out,
+        args.startup_timeout,
+        world_options=timing,
+        agent_options=agent_timing,
+        restart=args.restart,
+    )
 
 
 def run_local(scenario: Scenario, out: Path) -> int:
@@ -155,24 +244,28 @@ class Network:
     agent: tuple[str, ...]
     mode: str
     endpoint: str
+    lease_s: float = DEFAULT_LEASE_S
 
     @classmethod
-    def from_args(cls, args: argparse.Namespace) -> Network:
+    def from_args(cls, args: argparse.Namespace, *, lease_s: float = DEFAULT_LEASE_S) -> Network:
         if args.router is not None:
             ep = check_endpoint(args.router)
-            return cls(("--router", ep), ("--connect", ep), "client", ep)
+            return cls(("--router", ep), ("--connect", ep), "client", ep, lease_s)
         if args.connect is not None:
             ep = check_endpoint(args.connect)
-            return cls(("--connect", ep), ("--connect", ep), "client", ep)
+            return cls(("--connect", ep), ("--connect", ep), "client", ep, lease_s)
         ep = check_endpoint(args.listen or f"tcp/127.0.0.1:{free_port()}")
-        return cls(("--listen", ep), ("--peer", ep), "peer", ep)
+        return cls(("--listen", ep), ("--peer", ep), "peer", ep, lease_s)
 
     def launcher_config(self, connect_timeout_s: float) -> zenoh.Config:
         if self.mode == "client":
             return session_config(
-                mode="client", connect=[self.endpoint], connect_timeout_s=connect_timeout_s
+                mode="client",
+                connect=[self.endpoint],
+                connect_timeout_s=connect_timeout_s,
+                lease_s=self.lease_s,
             )
-        return session_config(mode="peer", connect=[self.endpoint])
+        return session_config(mode="peer", connect=[self.endpoint], lease_s=self.lease_s)
 
 
 def free_port() -> int:
@@ -187,12 +280,14 @@ class Children:
 
     def __init__(self) -> None:
         self.procs: dict[str, subprocess.Popen[bytes]] = {}
+        self.commands: dict[str, tuple[str, list[str]]] = {}
         self.env = dict(os.environ)
         self.env["PYTHONPATH"] = os.pathsep.join(
             p for p in (str(PROJECT_ROOT), os.environ.get("PYTHONPATH", "")) if p
         )
 
     def start(self, name: str, module: str, options: list[str]) -> None:
+        self.commands[name] = (module, options)
         self.procs[name] = subprocess.Popen(
             [sys.executable, "-m", module, *options], env=self.env, stdin=subprocess.DEVNULL
         )
@@ -212,6 +307,7 @@ class Children:
         for proc in self.procs.values():
             if proc.poll() is None:
                 proc.send_signal(signal.SIGTERM)
+                proc.send_signal(signal.SIGCONT)  # a frozen process handles it too
         deadline = time.perf_counter() + grace_s
         for proc in self.procs.values():
             with contextlib.suppress(subprocess.TimeoutExpired):
@@ -244,7 +340,15 @@ def launcher_session(
 
 
 def run_distributed(
-    scenario: Scenario, keys: KeySpace, network: Network, out: Path, startup_timeout_s: float
+    scenario: Scenario,
+    keys: KeySpace,
+    network: Network,
+    out: Path,
+    startup_timeout_s: float,
+    *,
+    world_options: list[str] | None = None,
+    agent_options: list[str] | None = None,
+    restart: bool = False,
 ) -> int:
     stop = StopFlag().install()
     children = Children()
@@ -264,14 +368,19 @@ def run_distributed(
                 "--out",
                 str(out),
                 *network.world,
+                *(world_options or []),
             ],
         )
         for j in range(scenario.robot_count):
             children.start(
-                f"agent {j}", "agents", [*common, *timeout, "--robot", str(j), *network.agent]
+                f"agent {j}",
+                "agents",
+                [*common, *timeout, "--robot", str(j), *network.agent, *(agent_options or [])],
             )
         try:
-            return _supervise(scenario, keys, network, out, startup_timeout_s, children, stop)
+            return _supervise(
+                scenario, keys, network, out, startup_timeout_s, children, stop, restart
+            )
         finally:
             children.stop(STOP_GRACE_S)
 
@@ -284,8 +393,11 @@ def _supervise(
     startup_timeout_s: float,
     children: Children,
     stop: StopFlag,
+    restart: bool = False,
 ) -> int:
     start = time.perf_counter()
+    lost: dict[str, str] = {}  # agents that died during the run, and how
+    restarts = 0
     deadline = start + startup_timeout_s
     events: queue.SimpleQueue[tuple[str, object, object]] = queue.SimpleQueue()
     presence = Presence(keys)
@@ -311,6 +423,21 @@ def _supervise(
             if exited.get("world") == EXIT_OK:
                 break
             failed = [n for n, code in exited.items() if code != EXIT_OK or n == "world"]
+            if ready_at is not None and "world" not in failed:
+                # The run goes on without a dead agent (its robot halts), or with a new one.
+                for name in failed:
+                    print(f"\nwarning: {children.describe(name)}", file=sys.stderr)
+                    if restart and restarts < MAX_RESTARTS:
+                        module, options = children.commands[name]
+                        if "--rejoin" not in options:
+                            options = [*options, "--rejoin"]
+                        children.start(name, module, options)
+                        restarts += 1
+                        print(f"restarted {name} (pid {children.procs[name].pid})", file=sys.stderr)
+                    else:
+                        lost[name] = children.describe(name)
+                        del children.procs[name]
+                failed = []
             if failed:
                 progress.close()
                 return _failed(children, failed)
@@ -348,8 +475,19 @@ def _supervise(
     if failed:
         return _failed(children, failed)
     record = RunRecord.load(out)
+    if lost:  # the run completed, without these robots' controllers
+        print(summary(scenario, record, end - (ready_at if ready_at is not None else start)))
+        for description in lost.values():
+            print(
+                f"error: {description}; its robot followed its last plan, then stopped",
+                file=sys.stderr,
+            )
+        return EXIT_FAILED
     print(summary(scenario, record, end - (ready_at if ready_at is not None else start)))
     print(f"startup       {(ready_at or start) - start:.2f} s until every process was ready")
+    print(realtime_summary(record))
+    if restarts:
+        print(f"restarts      {restarts}")
     print(f"run id        {keys.run_id}")
     print(f"record        {out}")
     return EXIT_OK

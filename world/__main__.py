@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 from typing import NoReturn
 
-from world.process import run_world
+from world.process import MODES, run_world
 from world.runtime import (
     DEFAULT_ENDPOINT,
     EXIT_BAD_INPUT,
@@ -32,7 +32,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m world",
         description="The world of a distributed run: owns the plant, serves the scenario, "
-        "applies the agents' inputs in lockstep and writes the run record.",
+        "applies the agents' inputs (lockstep or on the wall clock) and writes the run record.",
     )
     parser.add_argument("--run-id", required=True, help="the run's id (its key space)")
     parser.add_argument(
@@ -50,6 +50,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--startup-timeout", type=float, default=60.0, help="seconds to wait for the agents"
+    )
+    parser.add_argument(
+        "--mode",
+        choices=MODES,
+        default="lockstep",
+        help="lockstep: apply a step when every live robot has reported; realtime: tick on the "
+        "wall clock every dt (default: %(default)s)",
     )
     add_session_arguments(parser, listen_default=DEFAULT_ENDPOINT, peer_default=None)
     return parser
@@ -97,7 +104,13 @@ def main(argv: list[str] | None = None) -> int:
     stop = StopFlag().install()
     log.debug("run %s: %d robots, %d steps", keys.run_id, scenario.robot_count, scenario.step_count)
     return run_world(
-        scenario, keys, config, args.out, startup_timeout_s=args.startup_timeout, stop=stop
+        scenario,
+        keys,
+        config,
+        args.out,
+        startup_timeout_s=args.startup_timeout,
+        stop=stop,
+        mode=args.mode,
     )
 
 

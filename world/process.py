@@ -1,10 +1,14 @@
-"""The world process: owns the plant, publishes states, applies each step's inputs in lockstep.
+"""The world process: owns the plant, publishes states, applies each step's inputs.
 
-Lockstep: the world publishes every robot's state at t_k, waits until every robot's report for
-step k has arrived, advances the plant by dt with the reported inputs, publishes the step's
-telemetry, and goes on. Its record is built from the same arrays as the in-process loop's, so a
-run is the same record whatever the transport. After the last step it publishes the states at
-t_K (the agents' signal to leave) and waits briefly for them to go.
+Each step the world publishes every robot's state at t_k with the step's roster (the robots
+whose `ready` token it holds), collects the roster's reports, advances the plant by dt and
+publishes the step's telemetry. lockstep: it waits until every roster robot that is still alive
+has reported. realtime: step k's states go out at t0 + k dt on the wall clock and its reports
+must arrive before t0 + (k + 1) dt. A robot without a report (dead, frozen, late, or outside the
+roster) follows the tail of its last plan, then stands still (v = omega = 0). The record is
+built from the same arrays as the in-process loop's, so a lockstep run without faults is the
+same record whatever the transport. After the last step the world publishes the states at t_K
+(the agents' signal to leave) and waits briefly for them to go.
 """
 
 from __future__ import annotations
@@ -48,6 +52,17 @@ log = logging.getLogger("world")
 
 # How long the world waits for the agents to leave after the last step.
 LEAVE_TIMEOUT_S = 5.0
+MODES = ("lockstep", "realtime")
+
+
+def tail_input(plan: np.ndarray, age: int) -> tuple[np.ndarray, np.ndarray]:
+    """What a robot without a report applies `age` >= 1 steps after its last plan (N, 2) was
+    made: that plan's input of step `age`, or a stop past its end; and the rest of it, shifted
+    and padded with stops, as the step's plan (N, 2)."""
+    shifted = np.zeros_like(plan)
+    if age < len(plan):
+        shifted[: len(plan) - age] = plan[age:]
+    return shifted[0].copy(), shifted
 
 
 def per_step_arrays(steps: int, robots: int, generations: int) -> dict[str, np.ndarray]:
@@ -83,7 +98,12 @@ def store_report(per_step: dict[str, np.ndarray], report: StepReport) -> None:
 class World:
     """The run's true states and its record so far; `run` drives it over a Zenoh session."""
 
-    def __init__(self, scenario: Scenario, keys: KeySpace, stop: StopFlag) -> None:
+    def __init__(
+        self, scenario: Scenario, keys: KeySpace, stop: StopFlag, *, mode: str = "lockstep"
+    ) -> None:
+        if mode not in MODES:
+            raise ValueError(f"mode: must be one of {', '.join(MODES)}, got {mode!r}")
+        self.mode = mode
         self.scenario = scenario
         self.keys = keys
         self.stop = stop
@@ -97,6 +117,13 @@ class World:
         self.done = 0  # steps applied
         self.drops = DropCounter(log)
         self.agent_drops = np.zeros(robots, dtype=np.int64)
+        self.injected = np.zeros((2, robots), dtype=np.int64)  # drops, delays
+        self.tick_late_s = np.zeros(steps)
+        self.late_reports = 0
+        # Each robot's last plan (N, 2) and the step it was made for: its tail when silent.
+        self.last_plan = np.zeros((robots, scenario.mpc.horizon_steps, 2))
+        self.last_step = np.full(robots, -1, dtype=np.int64)
+        self.roster = np.ones(robots, dtype=bool)
         self.inbox = Inbox()
         self.presence = Presence(keys)
         self.running = False
@@ -112,6 +139,9 @@ class World:
             self.plans[:k].copy(),
             {name: values[:k].copy() for name, values in self.per_step.items()},
             dropped_messages=int(self.drops.total + self.agent_drops.sum()),
+            injected_drops=self.injected[0].copy(),
+            injected_delays=self.injected[1].copy(),
+            tick_late_s=self.tick_late_s[:k].copy(),
         )
 
     def run(self, session: zenoh.Session, *, startup_timeout_s: float) -> None:
@@ -141,15 +171,24 @@ class World:
         try:
             self._wait_ready(startup_timeout_s)
             self.running = True
+            dt_s = self.scenario.run.dt_s
+            t0 = time.perf_counter()
             for k in range(self.scenario.step_count):
+                deadline = None
+                if self.mode == "realtime":
+                    tick = t0 + k * dt_s
+                    self._idle_until(tick, step=k - 1)  # late reports of k - 1 are dropped
+                    self.tick_late_s[k] = max(0.0, time.perf_counter() - tick)
+                    deadline = tick + dt_s
+                self.roster = np.array([j in self.presence.ready for j in robots])
                 for j in robots:
-                    state_pubs[j].put(encode_state(k, j, self.states[k, j]))
-                self._collect(k)
+                    state_pubs[j].put(encode_state(k, j, self.states[k, j], self.roster))
+                self._collect(k, deadline)
                 self._apply(k)
                 telemetry.put(encode_telemetry(self.telemetry(k)))
             final = self.scenario.step_count
             for j in robots:
-                state_pubs[j].put(encode_state(final, j, self.states[final, j]))
+                state_pubs[j].put(encode_state(final, j, self.states[final, j], self.roster))
             self.running = False
             self._wait_leave()
         finally:
@@ -186,19 +225,46 @@ class World:
                 raise RunFailedError(f"robots {missing} not ready after {timeout_s:g} s")
             self._handle(event, step=-1)  # no report is valid before its state is out
 
-    def _collect(self, k: int) -> None:
+    def _idle_until(self, until: float, *, step: int) -> None:
+        while (event := self.inbox.get(self.stop, until)) is not None:
+            self._handle(event, step=step)
+
+    def _collect(self, k: int, deadline: float | None) -> None:
+        """Step k's reports: from every roster robot still alive (lockstep), or those in by
+        the deadline (realtime)."""
         self.reports = {}
-        while len(self.reports) < self.scenario.robot_count:
-            event = self.inbox.get(self.stop)
-            if event is not None:
-                self._handle(event, step=k)
+        while True:
+            waiting = [
+                j
+                for j in range(self.scenario.robot_count)
+                if self.roster[j] and j in self.presence.alive and j not in self.reports
+            ]
+            if not waiting:
+                return
+            event = self.inbox.get(self.stop, deadline)
+            if event is None:
+                return
+            self._handle(event, step=k)
 
     def _apply(self, k: int) -> None:
-        for j, report in self.reports.items():
+        per_step = self.per_step
+        for j in range(self.scenario.robot_count):
+            report = self.reports.get(j)
+            if report is None:  # silent: the tail of its last plan, then a stop
+                age = (
+                    k - int(self.last_step[j]) if self.last_step[j] >= 0 else len(self.last_plan[j])
+                )
+                self.inputs[k, j], self.plans[k, j] = tail_input(self.last_plan[j], age)
+                per_step["input_missing"][k, j] = True
+                per_step["deadline_met"][k, j] = False
+                continue
             self.inputs[k, j] = report.input
             self.plans[k, j] = report.plan
-            store_report(self.per_step, report)
+            store_report(per_step, report)
             self.agent_drops[j] = report.dropped_messages
+            self.injected[:, j] = (report.injected_drops, report.injected_delays)
+            self.last_plan[j] = report.plan
+            self.last_step[j] = k
         self.states[k + 1] = advance_plant(self.scenario, self.states[k], self.inputs[k])
         self.done = k + 1
 
@@ -216,7 +282,7 @@ class World:
         if kind == "presence":
             left = self.presence.update(tag, value)
             if left is not None and self.running:
-                raise RunFailedError(f"{left} left the run during step {self.done}")
+                log.warning("%s left the run during step %d", left, self.done)
             return
         robot: int = tag
         source = self.keys.report(robot)
@@ -225,6 +291,8 @@ class World:
             if robot in self.reports:
                 raise WireError(f"a second report for step {step}")
         except WireError as exc:
+            if self.running and str(exc).startswith("stale"):
+                self.late_reports += 1  # after its deadline, or from a robot that froze
             self.drops.drop(source, exc)
             return
         self.reports[robot] = report
@@ -238,9 +306,10 @@ def run_world(
     *,
     startup_timeout_s: float,
     stop: StopFlag,
+    mode: str = "lockstep",
 ) -> int:
     """Run the world until the scenario ends or a signal; write the record; the exit code."""
-    world = World(scenario, keys, stop)
+    world = World(scenario, keys, stop, mode=mode)
     try:
         session = open_session(config)
     except zenoh.ZError as exc:
@@ -258,6 +327,11 @@ def run_world(
         code = EXIT_FAILED
     finally:
         world.record().save(out)
+    if world.late_reports:
+        log.warning("%d reports came after their step was applied (ignored)", world.late_reports)
+    missing = int(world.per_step["input_missing"][: world.done].sum())
+    if missing:
+        log.warning("%d robot-steps without a report followed their plan's tail", missing)
     if world.drops.total or world.agent_drops.any():
         log.warning(
             "%s; the agents reported %d", world.drops.summary(), int(world.agent_drops.sum())

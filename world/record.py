@@ -26,7 +26,10 @@ class RunRecord:
     compute_s: (K, M) wall time of each robot's optimisation; deadline_met: (K, M) bool;
     stale_bests: (K, M) neighbour bests used from an earlier generation than asked for;
     input_missing: (K, M) bool, the world applied the plan's tail (or a stop) instead;
-    dropped_messages: () bad payloads dropped; scenario: the resolved scenario as JSON.
+    dropped_messages: () bad payloads dropped; injected_drops, injected_delays: (M,) best
+    messages each robot's fault injection dropped or delayed (scenario [faults]); tick_late_s:
+    (K,) how late the world published step k's states against its wall-clock schedule
+    (realtime mode; 0 in lockstep); scenario: the resolved scenario as JSON.
     """
 
     t: np.ndarray
@@ -48,6 +51,9 @@ class RunRecord:
     stale_bests: np.ndarray
     input_missing: np.ndarray
     dropped_messages: np.ndarray
+    injected_drops: np.ndarray
+    injected_delays: np.ndarray
+    tick_late_s: np.ndarray
     scenario: str
 
     def save(self, path: str | Path) -> None:
@@ -60,7 +66,12 @@ class RunRecord:
     @classmethod
     def load(cls, path: str | Path) -> RunRecord:
         with np.load(path, allow_pickle=False) as data:
-            values = {f.name: data[f.name] for f in fields(cls)}
+            values = {f.name: data[f.name] for f in fields(cls) if f.name in data}
+        # Records written before the fault fields existed: no faults, no lateness.
+        robots = values["states"].shape[1]
+        values.setdefault("injected_drops", np.zeros(robots, dtype=np.int64))
+        values.setdefault("injected_delays", np.zeros(robots, dtype=np.int64))
+        values.setdefault("tick_late_s", np.zeros(len(values["inputs"])))
         values["scenario"] = str(values["scenario"])
         return cls(**values)
 
@@ -97,6 +108,10 @@ def build_record(
     plans: np.ndarray,
     per_step: dict[str, np.ndarray],
     dropped_messages: int = 0,
+    *,
+    injected_drops: np.ndarray | None = None,
+    injected_delays: np.ndarray | None = None,
+    tick_late_s: np.ndarray | None = None,
 ) -> RunRecord:
     """Assemble a record; per_step holds the (K, M, ...) arrays named in RunRecord."""
     evaluation = evaluate_states(scenario, states)
@@ -127,9 +142,18 @@ def build_record(
         error_robot=evaluation.error_robot,
         E_T=np.array(evaluation.E_T),
         dropped_messages=np.array(dropped_messages),
+        injected_drops=_or_zeros(injected_drops, robots, np.int64),
+        injected_delays=_or_zeros(injected_delays, robots, np.int64),
+        tick_late_s=_or_zeros(tick_late_s, steps, np.float64),
         scenario=scenario.to_json(),
         **defaults,
     )
+
+
+def _or_zeros(values: np.ndarray | None, length: int, dtype: type) -> np.ndarray:
+    if values is None:
+        return np.zeros(length, dtype=dtype)
+    return np.asarray(values, dtype=dtype)
 
 
 def record_summary(record: RunRecord) -> dict[str, float]:

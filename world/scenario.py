@@ -442,6 +442,11 @@ def _check_ccpso(c: CcpsoConfig) -> None:
         raise ScenarioError(f"ccpso.velocity_clamp: must be in (0, 1], got {c.velocity_clamp!r}")
 
 
+def check_faults(f: FaultConfig) -> None:
+    """A ScenarioError naming the key if the fault fractions or the delay are impossible."""
+    _check_faults(f)
+
+
 def _check_faults(f: FaultConfig) -> None:
     for key in ("drop_best_fraction", "delay_best_fraction"):
         value = getattr(f, key)

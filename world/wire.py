@@ -14,6 +14,7 @@ one error type of this module; receivers count it in a DropCounter and carry on.
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import re
@@ -179,14 +180,26 @@ class Limits:
 
     def max_bytes(self, kind: str) -> int:
         """Size cap of a payload of `kind`, checked before decoding."""
+        return self._caps[kind]
+
+    @functools.cached_property
+    def _caps(self) -> dict[str, int]:
         n, m, h = self.horizon_steps, self.robots, max(self.generations, MAX_HISTORY)
         floats = {
-            "state": 3,
+            "state": 3 + m,  # and the roster, (M,) bool
             "best": 2 * n,
             "report": 2 + 2 * n + h,
             "telemetry": m * (3 + 2 + 2 * n + 5 + self.generations),
-        }[kind]
-        return 2 * _HEADER_BYTES + 8 * floats
+        }
+        return {kind: 2 * _HEADER_BYTES + 8 * count for kind, count in floats.items()}
+
+    @functools.cached_property
+    def plan_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Lower and upper bounds (2,) of a [v, omega] entry, with the round-off tolerance."""
+        tol = BOUND_TOLERANCE
+        lower = np.array([-tol, -self.omega_max_radps - tol])
+        upper = np.array([self.v_max_mps + tol, self.omega_max_radps + tol])
+        return lower, upper
 
 
 # ---------------------------------------------------------------------------------------------
@@ -195,11 +208,16 @@ class Limits:
 
 @dataclass(frozen=True)
 class StateMessage:
-    """Robot `robot`'s true state at t_k: state (3,) [x_m, y_m, theta_rad]."""
+    """Robot `robot`'s true state at t_k: state (3,) [x_m, y_m, theta_rad].
+
+    roster: (M,) bool, the robots the world waits for in step k (None: all of them); a robot
+    outside it computes nothing for the step, and its neighbours do not wait for its bests.
+    """
 
     k: int
     robot: int
     state: np.ndarray
+    roster: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -235,26 +253,47 @@ class StepReport:
     deadline_met: bool = True
     stale_bests: int = 0
     dropped_messages: int = 0
+    injected_drops: int = 0
+    injected_delays: int = 0
 
 
-def encode_state(k: int, robot: int, state: np.ndarray) -> bytes:
-    return _pack(
-        {"kind": "state", "k": k, "sender": WORLD, "robot": robot, "state": pack_array(state)}
+def encode_state(k: int, robot: int, state: np.ndarray, roster: np.ndarray | None = None) -> bytes:
+    msg: dict[str, Any] = {
+        "kind": "state",
+        "k": k,
+        "sender": WORLD,
+        "robot": robot,
+        "state": pack_array(state),
+    }
+    if roster is not None:
+        msg["roster"] = pack_array(np.asarray(roster, dtype=bool))
+    return _pack(msg)
+
+
+def decode_state(
+    payload: Payload, *, robot: int, limits: Limits, step: int, later: bool = False
+) -> StateMessage:
+    """The state on robot `robot`'s key, which must be for `step` (0..K; K ends the run), or
+    for any step from `step` on if `later` (a robot catching up after a freeze)."""
+    msg = _open(
+        payload,
+        "state",
+        ("k", "sender", "robot", "state"),
+        limits.max_bytes("state"),
+        optional=("roster",),
     )
-
-
-def decode_state(payload: Payload, *, robot: int, limits: Limits, step: int) -> StateMessage:
-    """The state on robot `robot`'s key, which must be for `step` (0..K; K ends the run)."""
-    msg = _open(payload, "state", ("k", "sender", "robot", "state"), limits.max_bytes("state"))
     _sender(msg, WORLD)
     if _int(msg, "robot", 0, limits.robots - 1) != robot:
         raise WireError(f"robot {msg['robot']} on the key of robot {robot}")
-    k = _step(msg, limits.steps, step)
+    k = _step(msg, limits.steps, step, ahead=limits.steps if later else 0)
+    roster = None
+    if "roster" in msg:
+        roster = unpack_array(msg["roster"], "roster", "|b1", (limits.robots,))
     state = unpack_array(msg["state"], "state", "<f8", (3,))
     _finite(state, "state")
     if np.abs(state[:2]).max() > MAX_POSITION_M or abs(state[2]) > MAX_POSITION_M:
         raise WireError(f"state: out of bounds, got {state.tolist()}")
-    return StateMessage(k, robot, state)
+    return StateMessage(k, robot, state, roster)
 
 
 def encode_best(k: int, number: int, robot: int, plan: np.ndarray) -> bytes:
@@ -262,12 +301,13 @@ def encode_best(k: int, number: int, robot: int, plan: np.ndarray) -> bytes:
 
 
 def decode_best(
-    payload: Payload, *, robot: int, limits: Limits, step: int, numbers: range
+    payload: Payload, *, robot: int, limits: Limits, step: int, numbers: range, ahead: int = 0
 ) -> BestMessage:
-    """A best on robot `robot`'s key, for `step` and an exchange number in `numbers`."""
+    """A best on robot `robot`'s key, for `step` (or up to `ahead` steps later) and an exchange
+    number in `numbers`."""
     msg = _open(payload, "best", ("k", "l", "sender", "plan"), limits.max_bytes("best"))
     _sender(msg, robot)
-    k = _step(msg, limits.steps - 1, step)
+    k = _step(msg, limits.steps - 1, step, ahead=ahead)
     number = _int(msg, "l", 0, limits.generations)
     if number not in numbers:
         when = "stale" if number < numbers.start else "ahead"
@@ -294,6 +334,8 @@ _REPORT_FIELDS = (
     "deadline_met",
     "stale_bests",
     "dropped_messages",
+    "injected_drops",
+    "injected_delays",
 )
 
 
@@ -315,6 +357,8 @@ def encode_report(report: StepReport) -> bytes:
             "deadline_met": bool(report.deadline_met),
             "stale_bests": int(report.stale_bests),
             "dropped_messages": int(report.dropped_messages),
+            "injected_drops": int(report.injected_drops),
+            "injected_delays": int(report.injected_delays),
         }
     )
 
@@ -346,6 +390,8 @@ def decode_report(payload: Payload, *, robot: int, limits: Limits, step: int) ->
         deadline_met=_bool(msg, "deadline_met"),
         stale_bests=_int(msg, "stale_bests", 0, 1 << 40),
         dropped_messages=_int(msg, "dropped_messages", 0, 1 << 62),
+        injected_drops=_int(msg, "injected_drops", 0, 1 << 62),
+        injected_delays=_int(msg, "injected_delays", 0, 1 << 62),
     )
 
 
@@ -441,6 +487,7 @@ def decode_scenario(payload: Payload, *, run_id: str) -> Scenario:
 
 
 _DTYPES = {"<f8": np.dtype("<f8"), "<i8": np.dtype("<i8"), "|b1": np.dtype("|b1")}
+_ARRAY_KEYS = {"dtype", "shape", "data"}
 
 
 def pack_array(values: np.ndarray) -> dict[str, Any]:
@@ -461,28 +508,27 @@ def unpack_array(
 ) -> np.ndarray:
     """The array in `value`, which must have exactly this dtype and shape (None: any length up
     to max_length). Returns a writable copy that owns its memory."""
-    if not isinstance(value, dict) or set(value) != {"dtype", "shape", "data"}:
+    if type(value) is not dict or value.keys() != _ARRAY_KEYS:
         raise WireError(f"{name}: must be an array map {{dtype, shape, data}}")
     if value["dtype"] != dtype:
         raise WireError(f"{name}: dtype must be {dtype!r}, got {value['dtype']!r}")
     got = value["shape"]
-    if not isinstance(got, list) or not all(type(d) is int for d in got):
-        raise WireError(f"{name}: shape must be a list of integers, got {got!r}")
-    if len(got) != len(shape) or any(
-        (want is None and not 0 <= have <= max_length) or (want is not None and have != want)
-        for have, want in zip(got, shape, strict=True)
-    ):
+    if type(got) is not list or len(got) != len(shape):
         raise WireError(f"{name}: shape must be {list(shape)}, got {got!r}")
+    for have, want in zip(got, shape, strict=True):
+        if type(have) is not int or not (
+            have == want if want is not None else 0 <= have <= max_length
+        ):
+            raise WireError(f"{name}: shape must be {list(shape)}, got {got!r}")
     data = value["data"]
-    if not isinstance(data, bytes):
+    if type(data) is not bytes:
         raise WireError(f"{name}: data must be bytes")
     dt = _DTYPES[dtype]
     if len(data) != math.prod(got) * dt.itemsize:
         raise WireError(f"{name}: {len(data)} bytes do not fill shape {got}")
-    array = np.frombuffer(data, dtype=dt).reshape(got).copy()
-    if dtype == "|b1" and not set(data) <= {0, 1}:
+    if dtype == "|b1" and data.strip(b"\x00\x01"):
         raise WireError(f"{name}: booleans must be bytes 0 or 1")
-    return array
+    return np.frombuffer(data, dtype=dt).reshape(got).copy()
 
 
 # ---------------------------------------------------------------------------------------------
@@ -497,8 +543,16 @@ def _refuse_ext(code: int, data: bytes) -> Any:
     raise WireError(f"msgpack extension type {code} is not part of the schema")
 
 
-def _open(payload: Payload, kind: str, fields: Sequence[str], max_bytes: int) -> dict[str, Any]:
-    """The map of a payload of `kind` with exactly `fields` (plus v and kind)."""
+def _open(
+    payload: Payload,
+    kind: str,
+    fields: Sequence[str],
+    max_bytes: int,
+    *,
+    optional: Sequence[str] = (),
+) -> dict[str, Any]:
+    """The map of a payload of `kind` with exactly `fields` (plus v, kind and any of
+    `optional`)."""
     size = len(payload)
     if size > max_bytes:
         raise WireError(f"payload of {size} bytes exceeds the {max_bytes}-byte cap of a {kind}")
@@ -516,7 +570,7 @@ def _open(payload: Payload, kind: str, fields: Sequence[str], max_bytes: int) ->
         raise WireError(f"schema version {version!r}, expected {SCHEMA_VERSION}")
     if msg.get("kind") != kind:
         raise WireError(f"kind {msg.get('kind')!r} on a {kind} key")
-    expected = {"v", "kind", *fields}
+    expected = {"v", "kind", *fields, *(name for name in optional if name in msg)}
     if set(msg) != expected:
         missing, extra = sorted(expected - set(msg)), sorted(set(msg) - expected)
         raise WireError(f"{kind}: missing fields {missing}, unknown fields {extra}")
@@ -563,9 +617,9 @@ def _bool(msg: dict[str, Any], key: str) -> bool:
     return value
 
 
-def _step(msg: dict[str, Any], last: int, expected: int) -> int:
+def _step(msg: dict[str, Any], last: int, expected: int, *, ahead: int = 0) -> int:
     k = _int(msg, "k", 0, last)
-    if k != expected:
+    if not expected <= k <= expected + ahead:
         raise WireError(f"{'stale' if k < expected else 'ahead'}: step {k}, expected {expected}")
     return k
 
@@ -577,13 +631,13 @@ def _finite(values: np.ndarray, name: str) -> None:
 
 def _check_plan(plan: np.ndarray, limits: Limits, name: str) -> None:
     """[v, omega] entries (..., 2) inside [0, V_max] x [-Omega_max, Omega_max]."""
+    lower, upper = limits.plan_bounds
+    if ((plan >= lower) & (plan <= upper)).all():  # NaN fails both comparisons
+        return
     _finite(plan, name)
-    tol = BOUND_TOLERANCE
-    v, omega = plan[..., 0], plan[..., 1]
-    if (v < -tol).any() or (v > limits.v_max_mps + tol).any():
+    if ((plan[..., 0] < lower[0]) | (plan[..., 0] > upper[0])).any():
         raise WireError(f"{name}: speed outside [0, {limits.v_max_mps}]")
-    if (np.abs(omega) > limits.omega_max_radps + tol).any():
-        raise WireError(f"{name}: turn rate outside +-{limits.omega_max_radps}")
+    raise WireError(f"{name}: turn rate outside +-{limits.omega_max_radps}")
 
 
 def _dims(msg: dict[str, Any]) -> tuple[int, int, int]:

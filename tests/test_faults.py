@@ -1,0 +1,68 @@
+"""Seeded fault injection on real processes: dropped best messages, counted in the record.
+
+Lockstep with a small swarm (cheap steps): a round waits for a neighbour's best only up to the
+round budget, so a dropped message costs a stale plan, not a deadlock.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from tests.test_distributed import finish, free_port, start
+from world.convergence import THRESHOLD
+from world.record import RunRecord
+
+SCENARIO = """
+[run]
+seed = 3
+duration_s = 20.0
+[ccpso]
+particles = 12
+generations = 40
+[robots]
+initial = [[-0.5, -1.0, 0.0], [0.0, -1.0, 1.5707963267948966], [0.5, -1.0, 1.5707963267948966]]
+leaders = [0]
+[faults]
+drop_best_fraction = 0.2
+"""
+# Converged, for this small swarm: e(t) falls to THRESHOLD (0.05, the core criterion) and
+# stays <= CONVERGED throughout the last 5 s. Without faults this 3-robot, 12-particle scenario
+# hovers between 0.03 and 0.065 there (in-process, measured), so 0.05 throughout is not a bar
+# even a fault-free run clears; 0.15 is.
+CONVERGED = 0.15
+
+
+def test_twenty_percent_of_bests_dropped_the_run_completes_and_converges(tmp_path: Path) -> None:
+    toml = tmp_path / "faults.toml"
+    toml.write_text(SCENARIO)
+    out = tmp_path / "run.npz"
+    proc = start(
+        "-m",
+        "scripts.launch",
+        "--scenario",
+        str(toml),
+        "--out",
+        str(out),
+        "--listen",
+        f"tcp/127.0.0.1:{free_port()}",
+    )
+    code, stdout, stderr = finish(proc, timeout_s=150)
+    assert code == 0, stderr[-3000:]
+    record = RunRecord.load(out)
+    assert len(record.inputs) == 100 and not record.input_missing.any()
+    sent = record.generations.sum(axis=0) + 100  # bests of numbers 0..L per step
+    fraction = record.injected_drops / sent
+    assert np.all(np.abs(fraction - 0.2) < 0.05), fraction
+    assert record.stale_bests.sum() > 0
+    tail = record.error[-26:]
+    print(f"drops {record.injected_drops.tolist()}, e(t) last 5 s max {tail.max():.3f}")
+    assert tail.max() <= CONVERGED
+    assert record.error[10:].min() <= THRESHOLD
+    assert "bests dropped" in stdout
+
+
+def test_fault_flags_are_validated() -> None:
+    code, _, stderr = finish(start("-m", "scripts.launch", "--drop-best", "1.5"), timeout_s=60)
+    assert code == 2 and "faults.drop_best_fraction: must be in [0, 1]" in stderr

@@ -1,0 +1,148 @@
+"""Realtime mode and crashes on real processes: deadlines, SIGKILL (with and without restart),
+SIGSTOP past the lease. Loopback, unique ports, multicast off; wall-clock by nature, so short.
+
+Assertions are about the protocol (a step is never late by a period, a dead robot halts, a
+restarted or resumed one rejoins), with margins for a loaded 2-core machine.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+from pathlib import Path
+
+import numpy as np
+
+from tests.test_distributed import (
+    Stderr,
+    child_pid,
+    free_port,
+    group_gone,
+    start,
+)
+from world.convergence import THRESHOLD
+from world.record import RunRecord
+
+SMALL_RT = """
+[run]
+seed = 7
+duration_s = {duration}
+[ccpso]
+particles = 12
+generations = 40
+[robots]
+initial = [[-0.5, -1.0, 0.0], [0.0, -1.0, 1.5707963267948966], [0.5, -1.0, 1.5707963267948966]]
+leaders = [0]
+"""
+DT_S = 0.2
+LEASE_S = 1.0
+
+
+def small(tmp_path: Path, duration: float) -> Path:
+    path = tmp_path / "small.toml"
+    path.write_text(SMALL_RT.format(duration=duration))
+    return path
+
+
+def launch(tmp_path: Path, *extra: str):
+    out = tmp_path / "run.npz"
+    proc = start(
+        "-m",
+        "scripts.launch",
+        "--mode",
+        "realtime",
+        "--lease",
+        f"{LEASE_S:g}",
+        "--out",
+        str(out),
+        "--listen",
+        f"tcp/127.0.0.1:{free_port()}",
+        *extra,
+    )
+    return proc, Stderr(proc), out
+
+
+def complete(record: RunRecord, steps: int) -> None:
+    """No corrupt record: every step there, every state finite."""
+    assert len(record.inputs) == steps
+    assert np.isfinite(record.states).all() and np.isfinite(record.error).all()
+
+
+def test_realtime_paper_scenario_meets_its_deadlines(tmp_path: Path) -> None:
+    proc, stderr, out = launch(tmp_path, "--duration", "10")
+    code = proc.wait(timeout=120)
+    stderr.thread.join(timeout=5)
+    assert code == 0, stderr.text[-3000:]
+    assert group_gone(proc.pid)
+    record = RunRecord.load(out)
+    complete(record, 50)
+    hit = float(record.deadline_met.mean())
+    gens = record.generations
+    print(f"deadline hit rate {hit:.3f}, generations mean {gens.mean():.1f} min {gens.min()}")
+    assert not record.input_missing.any(), np.argwhere(record.input_missing)
+    assert hit == 1.0
+    assert record.tick_late_s.max() < DT_S
+    assert (gens >= 1).all() and record.repaired.mean() > 0.5
+
+
+def kill_at_5_s(tmp_path: Path, *extra: str, duration: float) -> tuple[RunRecord, str, int, int]:
+    proc, stderr, out = launch(tmp_path, "--scenario", str(small(tmp_path, duration)), *extra)
+    stderr.wait_steps(25, timeout_s=90)  # t = 5 s
+    victim = child_pid(proc.pid, "--robot\x001\x00")
+    os.kill(victim, signal.SIGKILL)
+    code = proc.wait(timeout=duration + 60)
+    stderr.thread.join(timeout=5)
+    assert group_gone(proc.pid)
+    return RunRecord.load(out), stderr.text, code, victim
+
+
+def test_sigkill_at_5_s_the_run_goes_on_and_the_robot_halts(tmp_path: Path) -> None:
+    record, text, code, victim = kill_at_5_s(tmp_path, duration=9.0)
+    assert code == 1 and f"agent 1 (pid {victim}) was killed by SIGKILL" in text
+    complete(record, 45)
+    assert record.tick_late_s.max() < DT_S
+    missing = np.flatnonzero(record.input_missing[:, 1])
+    assert missing.size and missing[0] >= 24 and (record.input_missing[missing[0] :, 1]).all()
+    # Its tail runs out: the robot stands still within a horizon of the kill.
+    assert (record.inputs[missing[0] + 10 :, 1] == 0).all()
+    others = [0, 2]
+    assert not record.input_missing[:, others].any()
+    assert np.abs(record.error_robot[:, others]).max() < 5.0  # bounded, not diverging
+
+
+def test_sigkill_with_restart_rejoins_and_converges_again(tmp_path: Path) -> None:
+    record, text, code, _ = kill_at_5_s(tmp_path, "--restart", duration=16.0)
+    assert code == 0, text[-3000:]
+    assert "restarted agent 1" in text
+    complete(record, 80)
+    assert record.tick_late_s.max() < DT_S
+    missing = np.flatnonzero(record.input_missing[:, 1])
+    assert missing.size, "the kill left no trace"
+    rejoined = missing[-1] + 1
+    assert rejoined < 70 and not record.input_missing[rejoined:].any()
+    after = record.error[rejoined:]
+    assert after.min() <= THRESHOLD, f"e(t) after the rejoin: min {after.min():.3f}"
+
+
+def test_sigstop_for_twice_the_lease_is_detected_survived_and_rejoined(tmp_path: Path) -> None:
+    proc, stderr, out = launch(tmp_path, "--scenario", str(small(tmp_path, 12.0)))
+    stderr.wait_steps(15, timeout_s=90)
+    victim = child_pid(proc.pid, "--robot\x002\x00")
+    os.kill(victim, signal.SIGSTOP)
+    stopped_at = time.perf_counter()
+    time.sleep(2 * LEASE_S)
+    os.kill(victim, signal.SIGCONT)
+    frozen_s = time.perf_counter() - stopped_at
+    code = proc.wait(timeout=90)
+    stderr.thread.join(timeout=5)
+    assert code == 0, stderr.text[-3000:]  # survived: it exited cleanly at the end
+    assert "robot 2 left the run" in stderr.text  # detected by its lease
+    assert group_gone(proc.pid)
+    record = RunRecord.load(out)
+    complete(record, 60)
+    missing = np.flatnonzero(record.input_missing[:, 2])
+    assert missing.size >= round(LEASE_S / DT_S)
+    assert missing.size * DT_S < frozen_s + 3 * LEASE_S
+    assert not record.input_missing[missing[-1] + 1 :].any() and missing[-1] < 55  # rejoined
+    print(f"frozen {frozen_s:.2f} s, robot 2 without input for {missing.size * DT_S:.1f} s")
