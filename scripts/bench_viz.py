@@ -7,8 +7,8 @@ wall: the paper scenario in-process, interleaved: without Rerun; with an .rrd fi
 and a viewer (a windowless `rerun --serve-grpc`); with a file and that viewer SIGKILLed after a
 third of the steps. Prints each run's loop wall time and the medians; records are compared
 with the plain run's (compute_s aside) and must be identical.
-memory: feeds the logger child steps of the paper run as fast as it takes them (file + a
-viewer URL nobody answers) and samples the child's resident memory.
+memory: feeds the logger child steps of the paper run (file + a viewer that stops reading)
+and samples the child's resident memory.
 """
 
 from __future__ import annotations
@@ -149,29 +149,34 @@ def rss_mb(pid: int) -> float:
     return float("nan")
 
 
-def memory(steps: int, rate_hz: float) -> None:
+def memory(steps: int, rate_hz: float, stop_at: int) -> None:
+    """A viewer that accepts the connection and then stops reading (SIGSTOP at step stop_at):
+    the worst case, since a viewer that is not there at all fails the sink at once."""
     base = run_inprocess(with_overrides(default_scenario(), duration_s=10.0))
     scenario = with_overrides(default_scenario(), duration_s=steps * 0.2)
-    dead = f"rerun+http://127.0.0.1:{free_port()}/proxy"
     tmp = Path(tempfile.mkdtemp(prefix="ccmpc-bench-"))
-    options = VizOptions(save=tmp / "long.rrd", connect_viewer=dead)
     samples: list[float] = []
     start = time.perf_counter()
-    with LoggerProcess(scenario, options) as viz:
-        for k in range(steps):
-            step = telemetry_from_record(base, k % len(base.inputs))
-            viz.submit(replace(step, k=k, t_s=k * 0.2))
-            if k % 200 == 0:
-                samples.append(rss_mb(viz.process.pid))
-            time.sleep(max(0.0, start + (k + 1) / rate_hz - time.perf_counter()))
-        samples.append(rss_mb(viz.process.pid))
+    with windowless_viewer() as (viewer, url):
+        options = VizOptions(save=tmp / "long.rrd", connect_viewer=url)
+        with LoggerProcess(scenario, options) as viz:
+            for k in range(steps):
+                if k == stop_at:
+                    os.killpg(viewer.pid, signal.SIGSTOP)
+                step = telemetry_from_record(base, k % len(base.inputs))
+                viz.submit(replace(step, k=k, t_s=k * 0.2))
+                if k % 200 == 0:
+                    samples.append(rss_mb(viz.process.pid))
+                time.sleep(max(0.0, start + (k + 1) / rate_hz - time.perf_counter()))
+            samples.append(rss_mb(viz.process.pid))
+        os.killpg(viewer.pid, signal.SIGCONT)
     size_mb = (tmp / "long.rrd").stat().st_size / 1e6
     quarter = len(samples) // 4
     print(
-        f"{steps} steps at {rate_hz:g}/s to a file and a viewer nobody answers: logger RSS "
-        f"{samples[quarter]:.0f} MB after a quarter, {max(samples):.0f} MB peak, "
-        f"{samples[-1]:.0f} MB at the end; .rrd {size_mb:.1f} MB; {viz.dropped} steps dropped "
-        f"by the pipe; exit {viz.process.returncode}"
+        f"{steps} steps at {rate_hz:g}/s to a file and a viewer stopped at step {stop_at}: logger "
+        f"RSS {samples[1]:.0f} MB after 200 steps, {samples[quarter]:.0f} MB after a quarter, "
+        f"{max(samples):.0f} MB peak, {samples[-1]:.0f} MB at the end; .rrd {size_mb:.1f} MB; "
+        f"{viz.dropped} steps dropped by the pipe; logger exit {viz.process.returncode}"
     )
 
 
@@ -184,11 +189,12 @@ def main(argv: list[str] | None = None) -> int:
     m = sub.add_parser("memory")
     m.add_argument("--steps", type=int, default=10_000)
     m.add_argument("--rate", type=float, default=200.0, help="steps per second fed")
+    m.add_argument("--stop-viewer-at", type=int, default=1500, help="SIGSTOP the viewer here")
     args = parser.parse_args(argv)
     if args.what == "wall":
         wall(args.duration, args.repeats)
     else:
-        memory(args.steps, args.rate)
+        memory(args.steps, args.rate, args.stop_viewer_at)
     return 0
 
 

@@ -49,15 +49,19 @@ class StepResultLike(Protocol):
 
 
 def telemetry_from_result(
-    k: int, t_s: float, states: np.ndarray, result: StepResultLike
+    k: int, t_s: float, states: np.ndarray, result: StepResultLike, generations: int
 ) -> StepTelemetry:
     """Step k of an in-process run: states (M, 3) at t_k, and the step's solver result.
 
-    In-process there are no deadlines, missing inputs or stale bests; compute time is not
-    reported per robot to the observer, so it is zero here (the record has it).
+    cost_history is NaN-padded or cut to (M, generations), the record's width. In-process
+    there are no deadlines, missing inputs or stale bests; compute time is not reported per
+    robot to the observer, so it is zero here (the record has it).
     """
     robots = len(states)
     plan = np.array(result.plan, dtype=float)
+    history = np.full((robots, generations), np.nan)
+    width = min(generations, np.shape(result.cost_history)[1])
+    history[:, :width] = np.asarray(result.cost_history, dtype=float)[:, :width]
     return StepTelemetry(
         k=k,
         t_s=t_s,
@@ -68,7 +72,7 @@ def telemetry_from_result(
         terminal_residual=np.array(result.terminal_residual, dtype=float),
         opening_residual=np.array(result.opening_residual, dtype=float),
         generations=np.array(result.generations, dtype=np.int64),
-        cost_history=np.array(result.cost_history, dtype=float),
+        cost_history=history,
         deadline_met=np.ones(robots, dtype=bool),
         input_missing=np.zeros(robots, dtype=bool),
         stale_bests=np.zeros(robots, dtype=np.int64),
@@ -126,7 +130,8 @@ class LoggerProcess:
     def on_step(self, k: int, states_after: np.ndarray, result: StepResultLike) -> None:
         """The run_inprocess observer: step k's telemetry from the states before and the result."""
         t_s = k * self.scenario.run.dt_s
-        self.submit(telemetry_from_result(k, t_s, self._states, result))
+        generations = self.scenario.ccpso.generations
+        self.submit(telemetry_from_result(k, t_s, self._states, result, generations))
         self._states = np.array(states_after, dtype=float)
 
     def close(self, timeout_s: float = 60.0) -> int | None:
