@@ -15,8 +15,6 @@ import sys
 import tempfile
 from pathlib import Path
 
-import numpy as np
-
 from world.record import RunRecord
 
 ROOT = Path(__file__).resolve().parents[1]
