@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
 import dataclasses
+import functools
 import math
 import time
 import warnings
+from collections.abc import Callable, Iterator
 
 import numpy as np
 from numba import njit
@@ -66,21 +70,78 @@ def solve_step_sqp(
     iterations = np.zeros(len(opening), dtype=np.int64)
     repaired = np.zeros(len(opening), dtype=bool)
     history = np.full((len(opening), width), np.nan)
-    for b in range(len(opening)):
-        solved = solve_robot(
-            robot_problem(problem, b), robot_neighbourhood(nbh, b), opening[b], max_iterations
-        )
-        plans[b] = solved.plan
-        iterations[b] = solved.iterations
-        repaired[b] = solved.residual <= FEASIBLE_TOL
-        count = min(width, len(solved.cost_history))
-        history[b, :count] = solved.cost_history[:count]
+    with one_blas_thread():
+        for b in range(len(opening)):
+            solved = solve_robot(
+                robot_problem(problem, b), robot_neighbourhood(nbh, b), opening[b], max_iterations
+            )
+            plans[b] = solved.plan
+            iterations[b] = solved.iterations
+            repaired[b] = solved.residual <= FEASIBLE_TOL
+            count = min(width, len(solved.cost_history))
+            history[b, :count] = solved.cost_history[:count]
     final_nbr_plans = exchange(1, plans)
     result = finish_step(problem, plans, opening, final_nbr_plans, 0, repaired, history)
     result = dataclasses.replace(result, generations=iterations)
     if timing is not None:
         timing.compute_s = time.perf_counter() - start
     return result
+
+
+@contextlib.contextmanager
+def one_blas_thread() -> Iterator[None]:
+    """Run SLSQP's LAPACK calls on one OpenBLAS thread, then restore the thread count.
+
+    Its matrices are 20 x 20: a BLAS thread pool only spins, and on two busy cores the paper
+    run's SQP steps took 10x the wall time and 20x the CPU time with it (measured). No-op where
+    no OpenBLAS is found in the process (another BLAS, or not Linux).
+    """
+    controls = _openblas_thread_controls()
+    before = [get() for get, _ in controls]
+    for _, set_threads in controls:
+        set_threads(1)
+    try:
+        yield
+    finally:
+        for (_, set_threads), count in zip(controls, before, strict=True):
+            set_threads(count)
+
+
+# SciPy's and NumPy's wheels bundle OpenBLAS with prefixed symbols; a system one has plain names.
+_OPENBLAS_THREAD_SYMBOLS = (
+    ("scipy_openblas_get_num_threads", "scipy_openblas_set_num_threads"),
+    ("scipy_openblas_get_num_threads64_", "scipy_openblas_set_num_threads64_"),
+    ("openblas_get_num_threads", "openblas_set_num_threads"),
+)
+
+
+@functools.cache
+def _openblas_thread_controls() -> tuple[tuple[Callable[[], int], Callable[[int], None]], ...]:
+    """(get, set) thread-count functions of each OpenBLAS loaded in this process."""
+    try:
+        with open("/proc/self/maps") as maps:
+            paths = sorted(
+                {
+                    parts[5]
+                    for parts in (line.split() for line in maps)
+                    if len(parts) >= 6 and "openblas" in parts[5].rsplit("/", 1)[-1]
+                }
+            )
+    except OSError:
+        return ()
+    controls = []
+    for path in paths:
+        try:
+            library = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for get_name, set_name in _OPENBLAS_THREAD_SYMBOLS:
+            get = getattr(library, get_name, None)
+            set_threads = getattr(library, set_name, None)
+            if get is not None and set_threads is not None:
+                controls.append((get, set_threads))
+                break
+    return tuple(controls)
 
 
 def robot_problem(problem: StepProblem, b: int) -> StepProblem:

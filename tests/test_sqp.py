@@ -14,7 +14,9 @@ from agents.problem import neighbourhood, plan_costs, step_problem, terminal_lat
 from agents.sqp import (
     FEASIBLE_TOL,
     MAX_ITERATIONS,
+    _openblas_thread_controls,
     cost_and_gradients,
+    one_blas_thread,
     robot_arrays,
     robot_neighbourhood,
     robot_problem,
@@ -165,3 +167,13 @@ def test_plugs_into_the_closed_loop_with_bounded_inputs_and_reported_residual() 
         np.testing.assert_array_equal(record.repaired[k], solved <= FEASIBLE_TOL)
     assert record.repaired.mean() > 0.8  # 0.86 here: the transient from the start is hardest
     assert record.error[-1] < record.error[0]
+
+
+def test_slsqp_runs_on_one_blas_thread_and_the_count_is_restored() -> None:
+    controls = _openblas_thread_controls()
+    if not controls:
+        pytest.skip("no OpenBLAS in this process")
+    before = [get() for get, _ in controls]
+    with one_blas_thread():
+        assert [get() for get, _ in controls] == [1] * len(controls)
+    assert [get() for get, _ in controls] == before
