@@ -530,7 +530,11 @@ def _steps(
             log.warning("step %d abandoned: the world is at a later step", k)
             continue
         previous, previous_step = result.plan, k
-        met = mailbox.deadline is None or time.perf_counter() <= mailbox.deadline
+        # Met: the report leaves before the world's tick (the deadline is margin_s ahead of it).
+        met = (
+            mailbox.deadline is None
+            or time.perf_counter() <= mailbox.deadline + mailbox.options.margin_s
+        )
         report = _report(k, robot, result, timing, mailbox.drops.total)
         report = dataclasses.replace(
             report,
