@@ -15,7 +15,7 @@ import subprocess
 import sys
 import textwrap
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
@@ -346,6 +346,24 @@ def fake_viewer() -> Iterator[tuple[subprocess.Popen[bytes], str]]:
         proc.wait()
 
 
+def wait_until(condition: Callable[[], bool], timeout_s: float) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        assert time.monotonic() < deadline, "timed out"
+        time.sleep(0.02)
+
+
+def viewer_connected(url: str) -> bool:
+    """Whether a connection to the viewer's port is established (the logger's gRPC stream)."""
+    port = int(url.rsplit(":", 1)[1].split("/")[0])
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        for line in Path(table).read_text().splitlines()[1:]:
+            local, state = line.split()[1], line.split()[3]
+            if int(local.rsplit(":", 1)[1], 16) == port and state == "01":  # ESTABLISHED
+                return True
+    return False
+
+
 def test_killing_the_viewer_mid_run_changes_nothing(tmp_path: Path) -> None:
     """The record is bit-identical to a run without Rerun; the file gets every step; the loop's
     wall time is not held up (a blocking sink costs seconds: a spawn that cannot open a window
@@ -359,10 +377,15 @@ def test_killing_the_viewer_mid_run_changes_nothing(tmp_path: Path) -> None:
     with fake_viewer() as (viewer, url):
         options = VizOptions(save=out, connect_viewer=url)
         with LoggerProcess(scenario, options) as viz:
+            waited_s = 0.0
 
             def on_step(k: int, states: np.ndarray, result: object) -> None:
+                nonlocal waited_s
                 viz.on_step(k, states, result)  # type: ignore[arg-type]
-                if k == 3:
+                if k == 3:  # let the logger child start and connect, then kill its viewer
+                    start = time.perf_counter()
+                    wait_until(lambda: viewer_connected(url), 30.0)
+                    waited_s = time.perf_counter() - start
                     os.killpg(viewer.pid, signal.SIGKILL)
 
             start = time.perf_counter()
@@ -371,9 +394,9 @@ def test_killing_the_viewer_mid_run_changes_nothing(tmp_path: Path) -> None:
     for f in fields(RunRecord):
         if f.name != "compute_s":  # wall time, the one field that is not deterministic
             np.testing.assert_array_equal(getattr(record, f.name), getattr(plain, f.name), f.name)
-    assert viz.dropped == 0
+    assert viz.dropped == 0 and viz.process.returncode == 0
     check_complete(out, scenario)
-    assert viz_s < 2 * plain_s + 0.5, (viz_s, plain_s)
+    assert viz_s - waited_s < 2 * plain_s + 0.5, (viz_s, waited_s, plain_s)
 
 
 def test_a_viewer_that_never_answers_does_not_hold_up_the_run(tmp_path: Path) -> None:
@@ -473,14 +496,14 @@ def test_sigterm_to_the_logger_closes_the_recording(tmp_path: Path, tiny_record:
 
 def test_distributed_run_is_recorded_and_a_killed_viewer_changes_nothing(tmp_path: Path) -> None:
     """World, three agents and the logger (file + viewer) on loopback; the viewer is SIGKILLed
-    at step 2. The record equals the in-process run's, the file holds every step."""
+    mid-run. The record equals the in-process run's, the file holds every step."""
     import zenoh
 
     from viz.options import viz_token_key
     from world.runtime import session_config
     from world.wire import KeySpace, decode_telemetry
 
-    scenario = tiny_scenario()
+    scenario = tiny_scenario(duration_s=4.0)
     scenario_file = tmp_path / "scenario.json"
     scenario_file.write_text(scenario.to_json())
     expected = run_inprocess(scenario)
@@ -525,6 +548,7 @@ def test_distributed_run_is_recorded_and_a_killed_viewer_changes_nothing(tmp_pat
             )
             # What a launcher does: the agents start once the logger listens, so no step is lost.
             assert logger_token.recv() is not None
+            wait_until(lambda: viewer_connected(url), 30.0)  # so that the kill is mid-stream
             agents = [
                 start(
                     [sys.executable, "-m", "agents", *common, "--robot", str(j), "--peer", endpoint]
@@ -541,7 +565,7 @@ def test_distributed_run_is_recorded_and_a_killed_viewer_changes_nothing(tmp_pat
                 if proc.poll() is None:
                     proc.kill()
                     proc.wait()
-    assert viewer.poll() is not None and 2 in steps
+    assert viewer.poll() is not None and 2 in steps  # killed at step 2 of 20
     record = RunRecord.load(npz)
     for f in fields(RunRecord):
         if f.name not in ("compute_s", "dropped_messages"):

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 from pathlib import Path
 
@@ -44,6 +45,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--recording-id", help="Rerun recording id (default: the run id, or the record's name)"
     )
+    parser.add_argument(
+        "--nice",
+        type=int,
+        default=10,
+        help="raise this process's niceness by N, so that on a busy machine the control loop "
+        "gets the CPU first (default: %(default)s; 0 keeps it)",
+    )
     add_viz_arguments(parser, default_save=None)
     group = parser.add_argument_group("network (Zenoh; multicast scouting is always off)")
     group.add_argument("--listen", metavar="ENDPOINT", help="peer mode: listen here")
@@ -69,6 +77,9 @@ def main(argv: list[str] | None = None) -> int:
         fail(str(exc))
     if not options.enabled:
         fail("no sink: give --save FILE.rrd, --viewer, --connect-viewer URL or --serve-web")
+    if args.nice < 0:
+        fail(f"--nice: must be >= 0 (a logger never outranks the run), got {args.nice}")
+    os.nice(args.nice)
     stop = Stop().install(sigint=not args.stdin)
     if args.record is not None:
         code = replay(args, options, stop)

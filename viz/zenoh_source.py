@@ -2,9 +2,10 @@
 
 The world publishes telemetry with CongestionControl.DROP, so this process can be slow, stopped
 or killed without the control loop noticing. It subscribes with a callback that only enqueues,
-declares its own liveliness token once subscribed (a launcher may wait for it, so that no step
-is missed), waits for the world's token, takes the scenario from --scenario or the world's
-queryable, and ends when the last step arrives or the world's token goes.
+waits for the world's token, takes the scenario from --scenario or the world's queryable, opens
+its sinks, then declares its own liveliness token (a launcher may wait for it before starting
+the agents, so that no step is missed), and ends when the last step arrives or the world's
+token goes.
 """
 
 from __future__ import annotations
@@ -73,7 +74,6 @@ def _run(
     presence_sub = session.liveliness().declare_subscriber(
         keys.presence(), inbox.on_presence, history=True
     )
-    token = session.liveliness().declare_token(viz_token_key(keys))
     follower = _Follower(session, keys, inbox, stop)
     try:
         code = follower.follow(scenario, args, options)
@@ -83,7 +83,8 @@ def _run(
         log.error("%s", exc)
         code = EXIT_FAILED
     finally:
-        token.undeclare()
+        if follower.token is not None:
+            follower.token.undeclare()
         telemetry_sub.undeclare()
         presence_sub.undeclare()
     if follower.viz is not None:
@@ -103,6 +104,7 @@ class _Follower:
         self.drops = DropCounter(log)
         self.viz: Session | None = None
         self.limits: Limits | None = None
+        self.token: zenoh.LivelinessToken | None = None
 
     def follow(
         self, scenario: Scenario | None, args: argparse.Namespace, options: VizOptions
@@ -123,6 +125,8 @@ class _Follower:
             scenario = _ask_scenario(self.session, self.keys)
         self.limits = Limits.of(scenario)
         self.viz = Session(scenario, options, args.recording_id or self.keys.run_id)
+        # Subscribed, sinks open: from now on no step is lost (a launcher may wait for this).
+        self.token = self.session.liveliness().declare_token(viz_token_key(self.keys))
         last = scenario.step_count - 1
         if any(self._take(payload) == last for payload in early):
             return EXIT_OK
