@@ -258,11 +258,13 @@ def test_viz_imports_no_agents_and_its_options_no_rerun() -> None:
 
 
 def test_viewer_text_is_ascii() -> None:
-    """The viewer's font lacks most mathematical glyphs and aborts on one (seen: U+1D40)."""
-    for path in sorted((ROOT / "viz").glob("*.py")):
-        text = path.read_text()
+    """The viewer's font lacks most mathematical glyphs and aborts on one (seen: U+1D40), so
+    every string the viewer shows (view names, series names, labels, the text panel) is ASCII."""
+    for name in ("recording.py", "blueprint.py"):
+        text = (ROOT / "viz" / name).read_text()
         bad = sorted({c for c in text if ord(c) > 127})
-        assert not bad, f"{path.name}: {bad}"
+        assert not bad, f"{name}: {bad}"
+    assert rec.about_markdown(default_scenario()).isascii()
 
 
 # ---------------------------------------------------------------------------------------------
