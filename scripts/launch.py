@@ -28,6 +28,8 @@ import numpy as np
 import zenoh
 
 from scripts.cli import ProgressBar, add_scenario_arguments, fail, scenario_from_args
+from viz.options import VizOptions, VizOptionsError, add_viz_arguments, logger_argv
+from viz.options import viz_options_from_args as parse_viz_options
 from world.record import RunRecord
 from world.runtime import (
     DEFAULT_LEASE_S,
@@ -48,6 +50,10 @@ PROJECT_ROOT = Path(__file__).resolve().parents[1]
 # SIGINT/SIGTERM to the launcher: every process gone within this, SIGKILL after it.
 STOP_GRACE_S = 4.5
 MAX_RESTARTS = 10
+# Before step 0 the world waits at most this long for the Rerun logger to subscribe.
+VIZ_WAIT_S = 15.0
+# After the run the logger gets this long to flush its sinks (it exits on its own).
+VIZ_FLUSH_S = 20.0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -63,6 +69,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="zenoh: one process per robot and a world process; inproc: all in this process",
     )
     parser.add_argument("--out", type=Path, default=Path("run.npz"), help="run record (.npz)")
+    add_viz_arguments(parser, default_save=None)
     group = parser.add_argument_group("distributed runs (--transport zenoh)")
     group.add_argument("--run-id", help="the run's id (default: a new unique one)")
     group.add_argument("--prefix", default=DEFAULT_PREFIX, help="key prefix (default: %(default)s)")
@@ -181,8 +188,12 @@ def main(argv: list[str] | None = None) -> int:
     scenario = with_fault_args(scenario_from_args(args), args)
     if not args.out.parent.exists():
         fail(f"--out: folder {str(args.out.parent)!r} does not exist")
+    try:
+        viz = parse_viz_options(args)
+    except VizOptionsError as exc:
+        fail(str(exc))
     if args.transport == "inproc":
-        return run_local(scenario, args.out)
+        return run_local(scenario, args.out, viz)
     if args.startup_timeout <= 0:
         fail(f"--startup-timeout: must be > 0, got {args.startup_timeout}")
     try:
@@ -205,30 +216,43 @@ def main(argv: list[str] | None = None) -> int:
         world_options=timing,
         agent_options=agent_timing,
         restart=args.restart,
+        viz=viz,
     )
 
 
-def run_local(scenario: Scenario, out: Path) -> int:
+def run_local(scenario: Scenario, out: Path, viz: VizOptions | None = None) -> int:
     # Imported here: a distributed launcher needs none of the optimiser's compiled kernels.
     from agents.inprocess import run_inprocess
+    from viz.live import LoggerProcess
 
     progress = ProgressBar(scenario.step_count, "steps")
+    with contextlib.ExitStack() as stack:
+        # The logger is a child process fed through a bounded queue: it never blocks the loop.
+        logger = (
+            stack.enter_context(LoggerProcess(scenario, viz))
+            if viz is not None and viz.enabled
+            else None
+        )
 
-    def on_step(k: int, states: np.ndarray, result: object) -> None:
-        progress.update(k + 1)
+        def on_step(k: int, states: np.ndarray, result: object) -> None:
+            progress.update(k + 1)
+            if logger is not None:
+                logger.on_step(k, states, result)  # type: ignore[arg-type]
 
-    start = time.perf_counter()
-    try:
-        record = run_inprocess(scenario, on_step=on_step)
-    except KeyboardInterrupt:
+        start = time.perf_counter()
+        try:
+            record = run_inprocess(scenario, on_step=on_step)
+        except KeyboardInterrupt:
+            progress.close()
+            print("interrupted (the recording keeps the steps done)", file=sys.stderr)
+            return EXIT_STOPPED
+        wall_s = time.perf_counter() - start
         progress.close()
-        print("interrupted", file=sys.stderr)
-        return EXIT_STOPPED
-    wall_s = time.perf_counter() - start
-    progress.close()
     record.save(out)
     print(summary(scenario, record, wall_s))
     print(f"record        {out}")
+    if viz is not None and viz.save is not None:
+        print(f"recording     {viz.save}")
     return EXIT_OK
 
 
@@ -349,14 +373,17 @@ def run_distributed(
     world_options: list[str] | None = None,
     agent_options: list[str] | None = None,
     restart: bool = False,
+    viz: VizOptions | None = None,
 ) -> int:
     stop = StopFlag().install()
     children = Children()
+    logger: subprocess.Popen[bytes] | None = None
     with tempfile.TemporaryDirectory(prefix="ccmpc-") as tmp:
         scenario_file = Path(tmp) / "scenario.json"
         scenario_file.write_text(scenario.to_json())
         common = ["--run-id", keys.run_id, "--prefix", keys.prefix]
         timeout = ["--startup-timeout", f"{startup_timeout_s:g}"]
+        recording = viz is not None and viz.enabled
         children.start(
             "world",
             "world",
@@ -369,8 +396,24 @@ def run_distributed(
                 str(out),
                 *network.world,
                 *(world_options or []),
+                *(["--wait-viz", f"{VIZ_WAIT_S:g}"] if recording else []),
             ],
         )
+        if recording:
+            # Not one of the run's must-succeed children: a logger that fails costs the
+            # recording, never the run.
+            logger = subprocess.Popen(
+                logger_argv(
+                    viz,
+                    run_id=keys.run_id,
+                    prefix=keys.prefix,
+                    network=network.agent,
+                    scenario_file=scenario_file,
+                ),
+                env=children.env,
+                stdin=subprocess.DEVNULL,
+                start_new_session=True,
+            )
         for j in range(scenario.robot_count):
             children.start(
                 f"agent {j}",
@@ -383,6 +426,35 @@ def run_distributed(
             )
         finally:
             children.stop(STOP_GRACE_S)
+            if logger is not None:
+                _finish_logger(logger, viz, stop)
+
+
+def _finish_logger(logger: subprocess.Popen[bytes], viz: VizOptions | None, stop: StopFlag) -> None:
+    """Let the logger flush (it leaves after the last step or when the world's token goes).
+
+    A logger serving the web viewer serves on until Ctrl-C or SIGTERM.
+    """
+    if viz is not None and viz.serve_web and not stop:
+        print("serving the web viewer until Ctrl-C", file=sys.stderr)
+        while logger.poll() is None and not stop:
+            time.sleep(0.2)
+    stopped = bool(stop)
+    if stopped:
+        logger.send_signal(signal.SIGTERM)  # it closes every sink: the .rrd stays valid
+    try:
+        code = logger.wait(timeout=STOP_GRACE_S if stopped else VIZ_FLUSH_S)
+    except subprocess.TimeoutExpired:
+        logger.send_signal(signal.SIGTERM)
+        try:
+            code = logger.wait(timeout=STOP_GRACE_S)
+        except subprocess.TimeoutExpired:
+            logger.kill()
+            code = logger.wait()
+    if code not in (EXIT_OK, EXIT_STOPPED):
+        print(f"warning: the Rerun logger exited with status {code}", file=sys.stderr)
+    elif viz is not None and viz.save is not None:
+        print(f"recording     {viz.save}")
 
 
 def _supervise(

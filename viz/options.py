@@ -170,4 +170,4 @@ def viz_token_key(keys: KeySpace) -> str:
     A launcher that waits for it (briefly: the logger must never hold up a run) before it
     starts the agents loses no step. (Presence.parse_presence ignores it.)
     """
-    return f"{keys.root}/alive/viz"
+    return keys.alive_viz()

@@ -58,6 +58,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="lockstep: apply a step when every live robot has reported; realtime: tick on the "
         "wall clock every dt (default: %(default)s)",
     )
+    parser.add_argument(
+        "--wait-viz",
+        type=float,
+        default=0.0,
+        metavar="SECONDS",
+        help="before step 0, wait up to this long for the Rerun logger (default: no wait)",
+    )
     add_session_arguments(parser, listen_default=DEFAULT_ENDPOINT, peer_default=None)
     return parser
 
@@ -92,6 +99,8 @@ def main(argv: list[str] | None = None) -> int:
         fail(f"--out: folder {str(args.out.parent)!r} does not exist")
     if args.startup_timeout <= 0:
         fail(f"--startup-timeout: must be > 0, got {args.startup_timeout}")
+    if not 0 <= args.wait_viz <= 600:
+        fail(f"--wait-viz: must be in [0, 600] seconds, got {args.wait_viz}")
     try:
         keys = KeySpace(args.run_id, args.prefix)
         if args.router is not None:
@@ -111,6 +120,7 @@ def main(argv: list[str] | None = None) -> int:
         startup_timeout_s=args.startup_timeout,
         stop=stop,
         mode=args.mode,
+        wait_viz_s=args.wait_viz,
     )
 
 

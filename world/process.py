@@ -99,11 +99,18 @@ class World:
     """The run's true states and its record so far; `run` drives it over a Zenoh session."""
 
     def __init__(
-        self, scenario: Scenario, keys: KeySpace, stop: StopFlag, *, mode: str = "lockstep"
+        self,
+        scenario: Scenario,
+        keys: KeySpace,
+        stop: StopFlag,
+        *,
+        mode: str = "lockstep",
+        wait_viz_s: float = 0.0,
     ) -> None:
         if mode not in MODES:
             raise ValueError(f"mode: must be one of {', '.join(MODES)}, got {mode!r}")
         self.mode = mode
+        self.wait_viz_s = wait_viz_s
         self.scenario = scenario
         self.keys = keys
         self.stop = stop
@@ -224,6 +231,14 @@ class World:
                 missing = sorted(wanted - self.presence.ready)
                 raise RunFailedError(f"robots {missing} not ready after {timeout_s:g} s")
             self._handle(event, step=-1)  # no report is valid before its state is out
+        # A recording should start at step 0, but an observer never holds a run up for long.
+        viz_deadline = time.perf_counter() + self.wait_viz_s
+        while self.wait_viz_s > 0 and not self.presence.viz:
+            event = self.inbox.get(self.stop, viz_deadline)
+            if event is None:
+                log.warning("no Rerun logger after %g s; running without", self.wait_viz_s)
+                break
+            self._handle(event, step=-1)
 
     def _idle_until(self, until: float, *, step: int) -> None:
         while (event := self.inbox.get(self.stop, until)) is not None:
@@ -307,9 +322,13 @@ def run_world(
     startup_timeout_s: float,
     stop: StopFlag,
     mode: str = "lockstep",
+    wait_viz_s: float = 0.0,
 ) -> int:
-    """Run the world until the scenario ends or a signal; write the record; the exit code."""
-    world = World(scenario, keys, stop, mode=mode)
+    """Run the world until the scenario ends or a signal; write the record; the exit code.
+
+    wait_viz_s: once the robots are ready, wait up to this long for the Rerun logger's token.
+    """
+    world = World(scenario, keys, stop, mode=mode, wait_viz_s=wait_viz_s)
     try:
         session = open_session(config)
     except zenoh.ZError as exc:

@@ -258,6 +258,7 @@ class Presence:
     def __init__(self, keys: KeySpace) -> None:
         self.keys = keys
         self.world = False
+        self.viz = False  # the Rerun logger is subscribed to the telemetry
         self.alive: set[int] = set()
         self.ready: set[int] = set()
 
@@ -267,6 +268,9 @@ class Presence:
         if parsed is None:
             return None
         kind, robot = parsed
+        if kind == "viz":
+            self.viz = present
+            return None
         if robot is None:
             left = self.world and not present
             self.world = present

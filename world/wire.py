@@ -124,6 +124,10 @@ class KeySpace:
         """Declared once the agent subscribes to everything it needs."""
         return f"{self.root}/alive/robot/{robot}"
 
+    def alive_viz(self) -> str:
+        """The Rerun logger's token: it holds the telemetry subscription (see viz/)."""
+        return f"{self.root}/alive/viz"
+
     def ready_robot(self, robot: int) -> str:
         """Declared once the agent also sees its neighbours' alive tokens, i.e. they see its
         subscriptions: from then on nothing it publishes to them is lost."""
@@ -134,13 +138,16 @@ class KeySpace:
         return f"{self.root}/**"
 
     def parse_presence(self, key: str) -> tuple[str, int | None] | None:
-        """("alive", None) for the world, ("alive" | "ready", j) for robot j, None otherwise."""
+        """("alive", None) for the world, ("viz", None) for the Rerun logger, ("alive" | "ready", j)
+        for robot j, None otherwise."""
         head = self.root + "/"
         if not key.startswith(head):
             return None
         parts = key[len(head) :].split("/")
         if parts == ["alive", "world"]:
             return ("alive", None)
+        if parts == ["alive", "viz"]:
+            return ("viz", None)
         robot = len(parts) == 3 and parts[0] in ("alive", "ready") and parts[1] == "robot"
         if robot and parts[2].isdigit() and len(parts[2]) <= 6:
             return (parts[0], int(parts[2]))
