@@ -1,0 +1,145 @@
+"""Benchmark: the paper's scenario over Zenoh (one process per robot, lockstep) vs in-process.
+
+The distributed run is the real launcher (`python -m scripts.launch`, peer mode on loopback);
+this process joins its network only to watch: the run's wall time is from every process being
+ready to the telemetry of the last step, so process start-up (imports, loading the compiled
+kernels) is reported apart. The in-process run is measured in the same invocation, after a
+one-step warm-up.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import queue
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import zenoh
+
+from agents.inprocess import run_inprocess
+from scripts.launch import PROJECT_ROOT, free_port
+from world.record import RunRecord
+from world.runtime import Presence, session_config
+from world.scenario import Scenario, default_scenario, with_overrides
+from world.wire import KeySpace, WireError, decode_telemetry, new_run_id
+
+
+def inprocess_wall_s(scenario: Scenario) -> float:
+    run_inprocess(with_overrides(scenario, duration_s=scenario.run.dt_s))  # load the kernels
+    start = time.perf_counter()
+    run_inprocess(scenario)
+    return time.perf_counter() - start
+
+
+def distributed_run(duration_s: float, scenario: Scenario, out: Path) -> dict[str, float]:
+    """Launch the paper's scenario for duration_s over Zenoh and time it from here."""
+    keys = KeySpace(new_run_id())
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    argv = ["--duration", f"{duration_s!r}", "--out", str(out), "--listen", endpoint]
+    spawned = time.perf_counter()
+    launcher = subprocess.Popen(
+        [sys.executable, "-m", "scripts.launch", *argv, "--run-id", keys.run_id],
+        env={**os.environ, "PYTHONPATH": str(PROJECT_ROOT)},
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    events: queue.SimpleQueue[tuple[str, object, object, float]] = queue.SimpleQueue()
+    presence = Presence(keys)
+    robots = set(range(scenario.robot_count))
+    ready_at = last_at = 0.0
+    with zenoh.open(session_config(mode="peer", connect=[endpoint])) as session:
+        watch = session.liveliness().declare_subscriber(
+            keys.presence(),
+            lambda s: events.put(
+                ("p", str(s.key_expr), s.kind == zenoh.SampleKind.PUT, time.perf_counter())
+            ),
+            history=True,
+        )
+        telemetry = session.declare_subscriber(
+            keys.telemetry(), lambda s: events.put(("t", s.payload, None, time.perf_counter()))
+        )
+        while launcher.poll() is None or not events.empty():
+            try:
+                kind, a, b, at = events.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            if kind == "p":
+                presence.update(str(a), bool(b))
+                if not ready_at and presence.world and robots <= presence.ready:
+                    ready_at = at
+            else:
+                try:
+                    if decode_telemetry(a).k == scenario.step_count - 1:  # type: ignore[arg-type]
+                        last_at = at
+                except WireError:
+                    pass
+        watch.undeclare()
+        telemetry.undeclare()
+    if launcher.returncode != 0 or not (ready_at and last_at):
+        raise RuntimeError(f"the distributed run failed (exit status {launcher.returncode})")
+    record = RunRecord.load(out)
+    wall_s = last_at - ready_at
+    rounds = scenario.step_count * (scenario.ccpso.generations + 1)  # numbers 0..L per step
+    return {
+        "startup_s": ready_at - spawned,
+        "wall_s": wall_s,
+        "round_ms": wall_s / rounds * 1e3,
+        "agent_step_ms": float(record.compute_s.mean() * 1e3),
+        "E_T": float(record.E_T),
+    }
+
+
+def bench_distributed(duration_s: float = 100.0) -> dict[str, float]:
+    """Distributed and in-process wall times of the paper's scenario, and their ratio."""
+    scenario = with_overrides(default_scenario(), duration_s=duration_s)
+    load_before = os.getloadavg()[0]
+    with tempfile.TemporaryDirectory() as tmp:
+        distributed = distributed_run(duration_s, scenario, Path(tmp) / "run.npz")
+    inprocess_s = inprocess_wall_s(scenario)
+    return {
+        **{f"distributed_{k}": v for k, v in distributed.items()},
+        "inprocess_wall_s": inprocess_s,
+        "ratio_distributed_to_inprocess": distributed["wall_s"] / inprocess_s,
+        # Other work on the machine slows synchronous rounds most: report it with the figures.
+        "loadavg_1min_before": load_before,
+        "loadavg_1min_after": os.getloadavg()[0],
+        "robots": scenario.robot_count,
+        "steps": scenario.step_count,
+        "generations": scenario.ccpso.generations,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m scripts.bench_distributed", description=__doc__
+    )
+    parser.add_argument(
+        "--duration", type=float, default=100.0, help="simulated seconds (default: %(default)s)"
+    )
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    args = parser.parse_args(argv)
+    results = bench_distributed(args.duration)
+    if args.json:
+        print(json.dumps(results, indent=2))
+    else:
+        print(
+            f"{results['robots']} robots, {results['steps']} steps x "
+            f"{results['generations']} generations, lockstep over Zenoh (peer, loopback)\n"
+            f"distributed   {results['distributed_wall_s']:.1f} s wall "
+            f"(+ {results['distributed_startup_s']:.1f} s start-up), "
+            f"{results['distributed_round_ms']:.3f} ms per generation round\n"
+            f"in-process    {results['inprocess_wall_s']:.1f} s wall\n"
+            f"ratio         {results['ratio_distributed_to_inprocess']:.2f}x\n"
+            f"load average  {results['loadavg_1min_before']:.1f} before, "
+            f"{results['loadavg_1min_after']:.1f} after (2 cores: above 2 means contention)"
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
