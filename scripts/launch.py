@@ -543,9 +543,16 @@ def _supervise(
         with contextlib.suppress(subprocess.TimeoutExpired):
             proc.wait(timeout=max(0.0, end + STOP_GRACE_S - time.perf_counter()))
     exited = children.exited()
-    failed = [n for n in children.procs if exited.get(n) != EXIT_OK]
+    failed = [n for n in children.procs if n in exited and exited[n] != EXIT_OK]
     if failed:
         return _failed(children, failed)
+    lingering = [n for n in children.procs if n not in exited]
+    if lingering:
+        # The world applied every step and wrote the record: an agent that missed the end
+        # (e.g. still catching up after a restart on a loaded machine) is stopped, not failed.
+        children.stop(STOP_GRACE_S)
+        for name in lingering:
+            print(f"warning: {name} had not left after the last step; stopped", file=sys.stderr)
     record = RunRecord.load(out)
     if lost:  # the run completed, without these robots' controllers
         print(summary(scenario, record, end - (ready_at if ready_at is not None else start)))

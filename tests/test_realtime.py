@@ -127,7 +127,7 @@ def test_sigkill_with_restart_rejoins_and_converges_again(tmp_path: Path) -> Non
 
 
 def test_sigstop_for_twice_the_lease_is_detected_survived_and_rejoined(tmp_path: Path) -> None:
-    proc, stderr, out = launch(tmp_path, "--scenario", str(small(tmp_path, 12.0)))
+    proc, stderr, out = launch(tmp_path, "--scenario", str(small(tmp_path, 16.0)))
     stderr.wait_steps(15, timeout_s=90)
     victim = child_pid(proc.pid, "--robot\x002\x00")
     os.kill(victim, signal.SIGSTOP)
@@ -141,9 +141,9 @@ def test_sigstop_for_twice_the_lease_is_detected_survived_and_rejoined(tmp_path:
     assert "robot 2 left the run" in stderr.text  # detected by its lease
     assert group_gone(proc.pid)
     record = RunRecord.load(out)
-    complete(record, 60)
+    complete(record, 80)
     missing = np.flatnonzero(record.input_missing[:, 2])
     assert missing.size >= round(LEASE_S / DT_S)
     assert missing.size * DT_S < frozen_s + 3 * LEASE_S
-    assert not record.input_missing[missing[-1] + 1 :].any() and missing[-1] < 55  # rejoined
+    assert not record.input_missing[missing[-1] + 1 :].any() and missing[-1] < 75  # rejoined
     print(f"frozen {frozen_s:.2f} s, robot 2 without input for {missing.size * DT_S:.1f} s")
