@@ -292,6 +292,19 @@ class Network:
         return session_config(mode="peer", connect=[self.endpoint], lease_s=self.lease_s)
 
 
+def compile_kernels(scenario: Scenario) -> None:
+    """Compile the optimiser's numba kernels once, into their on-disk cache, before M agents
+    would each compile them at once (on a fresh checkout that is tens of CPU seconds each)."""
+    from agents.process import warm_up
+
+    start = time.perf_counter()
+    warm_up(scenario, 0)
+    if time.perf_counter() - start > 2.0:
+        print(
+            f"compiled the kernels in {time.perf_counter() - start:.1f} s (once)", file=sys.stderr
+        )
+
+
 def free_port() -> int:
     """A loopback TCP port free right now (the world binds it a moment later)."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
@@ -375,6 +388,7 @@ def run_distributed(
     restart: bool = False,
     viz: VizOptions | None = None,
 ) -> int:
+    compile_kernels(scenario)
     stop = StopFlag().install()
     children = Children()
     logger: subprocess.Popen[bytes] | None = None
