@@ -14,7 +14,7 @@ from agents.ccpso import StepResult
 from agents.controller import StepTiming, robot_rng, solve_step
 from agents.problem import step_problem
 from world.plant import advance_plant
-from world.record import RunRecord, build_record
+from world.record import RunRecord, build_record, per_step_arrays
 from world.scenario import Scenario
 
 # on_step(k, states_after (M, 3), result) is called after each step, e.g. to log it.
@@ -49,7 +49,7 @@ def run_inprocess(
     states[0] = scenario.initial
     inputs = np.empty((steps, len(robots), 2))
     plans = np.empty((steps, len(robots), horizon, 2))
-    per_step = _per_step_arrays(steps, len(robots), scenario.ccpso.generations)
+    per_step = per_step_arrays(steps, len(robots), scenario.ccpso.generations)
     previous = np.zeros((len(robots), horizon, 2))
     for k in range(steps):
         problem = step_problem(scenario, k, states[k], robots)
@@ -68,18 +68,6 @@ def run_inprocess(
         if on_step is not None:
             on_step(k, states[k + 1], result)
     return build_record(scenario, states, inputs, plans, per_step)
-
-
-def _per_step_arrays(steps: int, robots: int, generations: int) -> dict[str, np.ndarray]:
-    return {
-        "repaired": np.zeros((steps, robots), dtype=bool),
-        "generations": np.zeros((steps, robots), dtype=np.int64),
-        "terminal_residual": np.zeros((steps, robots)),
-        "opening_residual": np.zeros((steps, robots)),
-        "cost": np.zeros((steps, robots)),
-        "cost_history": np.full((steps, robots, generations), np.nan),
-        "compute_s": np.zeros((steps, robots)),
-    }
 
 
 def _store(per_step: dict[str, np.ndarray], k: int, result: StepResult, compute_s: float) -> None:

@@ -21,7 +21,7 @@ import numpy as np
 import zenoh
 
 from world.plant import advance_plant
-from world.record import RunRecord, build_record
+from world.record import RunRecord, build_record, per_step_arrays
 from world.runtime import (
     EXIT_FAILED,
     EXIT_OK,
@@ -63,22 +63,6 @@ def tail_input(plan: np.ndarray, age: int) -> tuple[np.ndarray, np.ndarray]:
     if age < len(plan):
         shifted[: len(plan) - age] = plan[age:]
     return shifted[0].copy(), shifted
-
-
-def per_step_arrays(steps: int, robots: int, generations: int) -> dict[str, np.ndarray]:
-    """The record's (K, M, ...) per-step arrays, filled as the in-process loop fills them."""
-    return {
-        "repaired": np.zeros((steps, robots), dtype=bool),
-        "generations": np.zeros((steps, robots), dtype=np.int64),
-        "terminal_residual": np.zeros((steps, robots)),
-        "opening_residual": np.zeros((steps, robots)),
-        "cost": np.zeros((steps, robots)),
-        "cost_history": np.full((steps, robots, generations), np.nan),
-        "compute_s": np.zeros((steps, robots)),
-        "deadline_met": np.ones((steps, robots), dtype=bool),
-        "stale_bests": np.zeros((steps, robots), dtype=np.int64),
-        "input_missing": np.zeros((steps, robots), dtype=bool),
-    }
 
 
 def store_report(per_step: dict[str, np.ndarray], report: StepReport) -> None:

@@ -101,6 +101,23 @@ def evaluate_states(scenario: Scenario, states: np.ndarray) -> Evaluation:
     return Evaluation(reference, errors, error, performance_index(error, scenario.run.dt_s))
 
 
+def per_step_arrays(steps: int, robots: int, generations: int) -> dict[str, np.ndarray]:
+    """The record's (K, M, ...) per-step arrays at their defaults: no step done yet, every
+    deadline met, nothing stale or missing; the loops fill them step by step."""
+    return {
+        "repaired": np.zeros((steps, robots), dtype=bool),
+        "generations": np.zeros((steps, robots), dtype=np.int64),
+        "terminal_residual": np.zeros((steps, robots)),
+        "opening_residual": np.zeros((steps, robots)),
+        "cost": np.zeros((steps, robots)),
+        "cost_history": np.full((steps, robots, generations), np.nan),
+        "compute_s": np.zeros((steps, robots)),
+        "deadline_met": np.ones((steps, robots), dtype=bool),
+        "stale_bests": np.zeros((steps, robots), dtype=np.int64),
+        "input_missing": np.zeros((steps, robots), dtype=bool),
+    }
+
+
 def build_record(
     scenario: Scenario,
     states: np.ndarray,
