@@ -20,13 +20,13 @@ _INV_TWO_PI = 1.0 / _TWO_PI
 
 
 @njit(cache=True, inline="always")
-def _wrap(angle: float) -> float:
+def wrap_scalar(angle: float) -> float:
     """Wrap to (-pi, pi] (a multiply, not a divide: this runs 30 times per plan)."""
     return angle - _TWO_PI * math.ceil((angle - math.pi) * _INV_TWO_PI)
 
 
 @njit(cache=True)
-def _rollout(state, plan, dt, x, y, theta, cos_theta, sin_theta):
+def rollout_plan(state, plan, dt, x, y, theta, cos_theta, sin_theta):
     """Euler rollout of one plan (N, 2) into x, y, theta, cos theta, sin theta (N + 1,)."""
     steps = plan.shape[0]
     x[0] = state[0]
@@ -154,7 +154,7 @@ def repair_batch(states, plans, targets, dt, omega_max, at_target_m, ok, stages)
     x, y, theta, cos_theta, sin_theta = work[0], work[1], work[2], work[3], work[4]
     for b in range(batch):
         for p in range(particles):
-            _rollout(states[b], plans[b, p], dt, x, y, theta, cos_theta, sin_theta)
+            rollout_plan(states[b], plans[b, p], dt, x, y, theta, cos_theta, sin_theta)
             good, touched = _repair_one(
                 plans[b, p], targets[b], dt, omega_max, at_target_m, x, y, cos_theta, sin_theta
             )
@@ -189,9 +189,9 @@ def _cost_one(
     for m in range(1, steps + 1):
         z_x = gain[b] * (desired[b, m, 0] - x[m])
         z_y = gain[b] * (desired[b, m, 1] - y[m])
-        e_theta = mu[b] * _wrap(ref_theta[b, m] - theta[m])
+        e_theta = mu[b] * wrap_scalar(ref_theta[b, m] - theta[m])
         for k in range(width):
-            e_theta = e_theta + nbr_weight[b, k] * _wrap(nbr_theta[b, k, m] - theta[m])
+            e_theta = e_theta + nbr_weight[b, k] * wrap_scalar(nbr_theta[b, k, m] - theta[m])
         c = cos_theta[m]
         s = sin_theta[m]
         e_x = c * z_x + s * z_y
@@ -218,7 +218,7 @@ def cost_batch(states, plans, desired, nbr_theta, nbr_weight, ref_theta, mu, gai
     for b in range(batch):
         for p in range(particles):
             plan = plans[b, p]
-            _rollout(states[b], plan, dt, x, y, theta, cos_theta, sin_theta)
+            rollout_plan(states[b], plan, dt, x, y, theta, cos_theta, sin_theta)
             out[b, p] = _cost_one(
                 plan,
                 x,
@@ -269,7 +269,7 @@ def repair_and_cost_batch(
         target = desired[b, steps]
         for p in range(particles):
             plan = plans[b, p]
-            _rollout(states[b], plan, dt, x, y, theta, cos_theta, sin_theta)
+            rollout_plan(states[b], plan, dt, x, y, theta, cos_theta, sin_theta)
             good, touched = _repair_one(
                 plan, target, dt, omega_max, at_target_m, x, y, cos_theta, sin_theta
             )
@@ -375,7 +375,7 @@ def neighbourhood_batch(
             desired[b, m, 0] = mu[b] * ref_xy[b, m, 0]
             desired[b, m, 1] = mu[b] * ref_xy[b, m, 1]
         for k in range(width):
-            _rollout(nbr_state[b, k], nbr_plans[b, k], dt, x, y, theta, cos_theta, sin_theta)
+            rollout_plan(nbr_state[b, k], nbr_plans[b, k], dt, x, y, theta, cos_theta, sin_theta)
             w = nbr_weight[b, k]
             for m in range(steps + 1):
                 nbr_theta[b, k, m] = theta[m]

@@ -6,7 +6,6 @@ import contextlib
 import ctypes
 import dataclasses
 import functools
-import math
 import time
 import warnings
 from collections.abc import Callable, Iterator
@@ -17,6 +16,7 @@ from scipy.optimize import minimize
 
 from agents.ccpso import StepResult, finish_step, shifted_plan
 from agents.controller import Exchange, StepTiming
+from agents.kernels import rollout_plan, wrap_scalar
 from agents.problem import Neighbourhood, StepProblem, neighbourhood
 from world.scenario import Scenario
 
@@ -253,14 +253,6 @@ def robot_arrays(problem: StepProblem, nbh: Neighbourhood) -> tuple:
     )
 
 
-_TWO_PI = 2.0 * math.pi
-
-
-@njit(cache=True, inline="always")
-def _wrap(angle: float) -> float:
-    return angle - _TWO_PI * math.ceil((angle - math.pi) / _TWO_PI)
-
-
 @njit(cache=True)
 def cost_and_gradients(
     plan, state, desired, nbr_theta, nbr_weight, ref_theta, mu, gain, q, r, dt, cost_grad, lat_grad
@@ -278,17 +270,7 @@ def cost_and_gradients(
     theta = np.empty(steps + 1)
     cos_theta = np.empty(steps + 1)
     sin_theta = np.empty(steps + 1)
-    x[0] = state[0]
-    y[0] = state[1]
-    theta[0] = state[2]
-    for m in range(steps):
-        cos_theta[m] = math.cos(theta[m])
-        sin_theta[m] = math.sin(theta[m])
-        theta[m + 1] = theta[m] + plan[m, 1] * dt
-        x[m + 1] = x[m] + plan[m, 0] * dt * cos_theta[m]
-        y[m + 1] = y[m] + plan[m, 0] * dt * sin_theta[m]
-    cos_theta[steps] = math.cos(theta[steps])
-    sin_theta[steps] = math.sin(theta[steps])
+    rollout_plan(state, plan, dt, x, y, theta, cos_theta, sin_theta)
     # Partials of J in x_m, y_m, theta_m (m = 1..N), chained through the rollout afterwards.
     g_x = np.zeros(steps + 1)
     g_y = np.zeros(steps + 1)
@@ -298,10 +280,10 @@ def cost_and_gradients(
     for m in range(1, steps + 1):
         z_x = gain * (desired[m, 0] - x[m])
         z_y = gain * (desired[m, 1] - y[m])
-        e_theta = mu * _wrap(ref_theta[m] - theta[m])
+        e_theta = mu * wrap_scalar(ref_theta[m] - theta[m])
         turn_gain = mu  # d e_theta / d theta_m = -(mu + sum of weights)
         for k in range(nbr_theta.shape[0]):
-            e_theta = e_theta + nbr_weight[k] * _wrap(nbr_theta[k, m] - theta[m])
+            e_theta = e_theta + nbr_weight[k] * wrap_scalar(nbr_theta[k, m] - theta[m])
             turn_gain += nbr_weight[k]
         c = cos_theta[m]
         s = sin_theta[m]
