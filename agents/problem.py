@@ -133,12 +133,9 @@ def horizon_sum(values: np.ndarray) -> np.ndarray:
     return np.cumsum(values, axis=-1)[..., -1]
 
 
-def plan_costs(problem: StepProblem, nbh: Neighbourhood, plans: np.ndarray) -> np.ndarray:
-    """J_j (5) of candidate plans (B, P, N, 2) -> (B, P), compiled (see plan_costs_numpy)."""
-    out = np.empty(plans.shape[:2])
-    cost_batch(
-        problem.state,
-        np.ascontiguousarray(plans, dtype=float),
+def _cost_terms(problem: StepProblem, nbh: Neighbourhood) -> tuple:
+    """What the compiled cost needs besides the plans, in its argument order."""
+    return (
         nbh.desired,
         nbh.nbr_theta,
         problem.nbr_weight,
@@ -148,7 +145,14 @@ def plan_costs(problem: StepProblem, nbh: Neighbourhood, plans: np.ndarray) -> n
         problem.q,
         problem.r,
         problem.dt_s,
-        out,
+    )
+
+
+def plan_costs(problem: StepProblem, nbh: Neighbourhood, plans: np.ndarray) -> np.ndarray:
+    """J_j (5) of candidate plans (B, P, N, 2) -> (B, P), compiled (see plan_costs_numpy)."""
+    out = np.empty(plans.shape[:2])
+    cost_batch(
+        problem.state, np.ascontiguousarray(plans, dtype=float), *_cost_terms(problem, nbh), out
     )
     return out
 
@@ -167,15 +171,7 @@ def repair_and_cost(
     repair_and_cost_batch(
         problem.state,
         plans,
-        nbh.desired,
-        nbh.nbr_theta,
-        problem.nbr_weight,
-        np.ascontiguousarray(problem.reference[..., 2]),
-        problem.mu,
-        nbh.gain,
-        problem.q,
-        problem.r,
-        problem.dt_s,
+        *_cost_terms(problem, nbh),
         problem.omega_max_radps,
         float(at_target_m),
         ok,
