@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from tests.test_distributed import (
     Stderr,
@@ -21,6 +22,8 @@ from tests.test_distributed import (
     group_gone,
     start,
 )
+from tests.test_viz import read_rrd, verify
+from viz import recording as rec
 from world.convergence import THRESHOLD
 from world.record import RunRecord
 
@@ -61,6 +64,14 @@ def launch(tmp_path: Path, *extra: str):
         *extra,
     )
     return proc, Stderr(proc), out
+
+
+def any_child(parent: int, marker: str) -> bool:
+    try:
+        child_pid(parent, marker)
+    except AssertionError:
+        return False
+    return True
 
 
 def complete(record: RunRecord, steps: int) -> None:
@@ -147,3 +158,54 @@ def test_sigstop_for_twice_the_lease_is_detected_survived_and_rejoined(tmp_path:
     assert missing.size * DT_S < frozen_s + 3 * LEASE_S
     assert not record.input_missing[missing[-1] + 1 :].any() and missing[-1] < 75  # rejoined
     print(f"frozen {frozen_s:.2f} s, robot 2 without input for {missing.size * DT_S:.1f} s")
+
+
+@pytest.mark.parametrize(
+    ("sig", "state"),
+    [(signal.SIGINT, "running"), (signal.SIGTERM, "agent frozen"), (signal.SIGTERM, "starting")],
+)
+def test_a_signal_ends_a_realtime_run_within_5_s_with_a_complete_record_and_a_valid_rrd(
+    tmp_path: Path, sig: signal.Signals, state: str
+) -> None:
+    """Ctrl-C (SIGINT to the whole group) mid-run; `kill` (SIGTERM to the launcher alone) while
+    an agent is SIGSTOPped, or while the processes are still starting: every process is gone
+    within 5 s, the record holds the steps done and the recording the same steps."""
+    rrd = tmp_path / "run.rrd"
+    proc, stderr, out = launch(
+        tmp_path, "--scenario", str(small(tmp_path, 60.0)), "--save", str(rrd)
+    )
+    if state == "starting":
+        # Once the launcher has started its children, which are importing or connecting.
+        deadline = time.perf_counter() + 60
+        while not any_child(proc.pid, "agents"):
+            assert time.perf_counter() < deadline and proc.poll() is None, stderr.text[-2000:]
+            time.sleep(0.05)
+    else:
+        stderr.wait_steps(10, timeout_s=90)
+    if state == "agent frozen":
+        os.kill(child_pid(proc.pid, "--robot\x001\x00"), signal.SIGSTOP)
+        time.sleep(0.5)
+    if state == "running":
+        os.killpg(proc.pid, sig)
+    else:
+        proc.send_signal(sig)
+    sent = time.perf_counter()
+    code = proc.wait(timeout=30)
+    stopped_s = time.perf_counter() - sent
+    stderr.thread.join(timeout=5)
+    assert code == 130, stderr.text[-3000:]
+    assert stopped_s < 5.0 and group_gone(proc.pid), f"stopped after {stopped_s:.2f} s"
+    print(f"{state}: stopped {stopped_s:.2f} s after {sig.name}")
+    if state == "starting" and "no record" in stderr.text:
+        assert not out.exists()  # the world had not started: there was nothing to record
+        return
+    record = RunRecord.load(out)
+    steps = len(record.inputs)
+    assert f"record of {steps} steps" in stderr.text
+    assert state == "starting" or steps >= 10
+    complete(record, steps)
+    if steps:
+        verify(rrd)
+        logged = read_rrd(rrd).get(f"/{rec.ERROR_FORMATION}")
+        # Every step the world applied is in the recording (it is published as it is applied).
+        assert logged is not None and logged.steps == list(range(steps)), steps
