@@ -36,6 +36,7 @@ from world.runtime import (
     RunFailedError,
     StopFlag,
     StopRequestedError,
+    closing,
     open_session,
 )
 from world.scenario import Scenario
@@ -61,6 +62,7 @@ DEFAULT_MARGIN_S = 0.03
 # A round waits this long for a neighbour's best (realtime, or lockstep with faults).
 DEFAULT_ROUND_BUDGET_S = 0.01
 GENERATION_SAFETY = 1.5
+FINISH_WINDOW = 5  # steps over which the time to finish a step is remembered
 REJOIN_WAIT_S = 1.0
 FAULT_STREAM = 0xFA17  # spawn key of the fault-injection stream, beside the robot's own
 
@@ -345,12 +347,12 @@ def run_agent(
 ) -> int:
     """Run robot `robot` of the run until its end or a signal; the exit code."""
     try:
-        session = open_session(config)
+        session = open_session(config, one_zenoh_thread=True)
     except zenoh.ZError as exc:
         log.error("cannot open a Zenoh session: %s", str(exc).split(" at ")[0])
         return EXIT_FAILED
     try:
-        with session:
+        with closing(session, log):
             _run(session, keys, robot, startup_timeout_s, stop, options or AgentOptions())
     except StopRequestedError as exc:
         log.warning("stopped by %s", exc)
@@ -489,7 +491,7 @@ def _steps(
     previous = np.zeros((1, horizon, 2))
     previous_step = -1
     rngs = [robot_rng(scenario.run.seed, robot)]
-    realtime = mailbox.options.mode == "realtime"
+    clock = GenerationClock() if mailbox.options.mode == "realtime" else None
     while True:
         own = mailbox.begin_step()
         k = own.k
@@ -513,9 +515,9 @@ def _steps(
                 best_pub.put(encode_best(k, number, robot, plan))
 
             timing = StepTiming()
-            clock = GenerationClock(mailbox.deadline) if realtime else None
             exchange = mailbox.exchange(publish)
             if clock is not None:
+                clock.begin(mailbox.deadline)
                 exchange = clock.timed(exchange)
             result = _solve(
                 scenario,
@@ -544,17 +546,30 @@ def _steps(
             injected_delays=best_pub.delays,
         )
         report_pub.put(encode_report(report))
+        if clock is not None:
+            clock.reported()
         mailbox.next_step()
 
 
 class GenerationClock:
-    """The anytime stop: no generation starts that would not end before the deadline (its
-    cost estimated from the slowest generation of the step so far, with a safety factor)."""
+    """The anytime stop: no generation starts that would not end, and leave time to finish the
+    step, before the deadline. A generation's cost is the slowest of the step so far, with a
+    safety factor; finishing (the final evaluation, encoding and sending the report) is the
+    slowest of the last steps' finishes, which on a crowded machine is several milliseconds."""
 
-    def __init__(self, deadline: float | None) -> None:
+    def __init__(self, finish_s: float = 0.0) -> None:
+        self.deadline: float | None = None
+        self.finish_s = finish_s
+        self._finishes: list[float] = []
+        self.last = 0.0
+        self.slowest_s = 0.0
+        self.stopped_at: float | None = None
+
+    def begin(self, deadline: float | None) -> None:
         self.deadline = deadline
         self.last = time.perf_counter()
         self.slowest_s = 0.0
+        self.stopped_at = None
 
     def timed(self, exchange: Exchange) -> Exchange:
         def timed_exchange(number: int, plans: np.ndarray) -> np.ndarray:
@@ -570,7 +585,17 @@ class GenerationClock:
     def stop_early(self, generation: int) -> bool:
         if self.deadline is None:
             return False
-        return time.perf_counter() + GENERATION_SAFETY * self.slowest_s > self.deadline
+        now = time.perf_counter()
+        if now + GENERATION_SAFETY * self.slowest_s + self.finish_s > self.deadline:
+            self.stopped_at = now
+            return True
+        return False
+
+    def reported(self) -> None:
+        """The step's report is sent: learn how long finishing took (last FINISH_WINDOW)."""
+        started = self.stopped_at if self.stopped_at is not None else self.last
+        self._finishes = [*self._finishes[-(FINISH_WINDOW - 1) :], time.perf_counter() - started]
+        self.finish_s = max(self._finishes)
 
 
 def warm_up(scenario: Scenario, robot: int) -> None:

@@ -1,4 +1,8 @@
-"""Benchmarks: CCPSO generation cost, the paper's scenario in one process; they measure only."""
+"""Benchmarks: CCPSO generation cost, the paper's scenario in one process; they measure only.
+
+--realtime runs scripts.bench_realtime instead: the largest robot count that meets every
+deadline at 5 Hz with the full generations, and the generations reached at 10, 20, 50 robots.
+"""
 
 from __future__ import annotations
 
@@ -63,7 +67,16 @@ def main(argv: list[str] | None = None) -> int:
         "--quick", action="store_true", help="a 20 s scenario instead of the paper's 100 s"
     )
     parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.add_argument(
+        "--realtime",
+        action="store_true",
+        help="the realtime benchmark (python -m scripts.bench_realtime with its defaults)",
+    )
     args = parser.parse_args(argv)
+    if args.realtime:
+        from scripts import bench_realtime
+
+        return bench_realtime.main([])
     scenario = default_scenario()
     if args.quick:
         scenario = with_overrides(scenario, duration_s=20.0)

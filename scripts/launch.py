@@ -50,6 +50,14 @@ PROJECT_ROOT = Path(__file__).resolve().parents[1]
 # SIGINT/SIGTERM to the launcher: every process gone within this, SIGKILL after it.
 STOP_GRACE_S = 4.5
 MAX_RESTARTS = 10
+# Startup: imports, loading the compiled kernels and a warm-up step cost each agent about
+# 1.3 CPU-s, so 50 agents need about 35 s on two idle cores and longer on busy ones.
+STARTUP_TIMEOUT_S = 60.0
+# Peers link to every other peer (gossip): past this many agents, a run with no network
+# option meets at a router instead (measured: 30 peers start and stop cleanly; of 40 and 50,
+# some agents were not ready after 150 s, or did not stop within the grace).
+PEER_MESH_MAX_ROBOTS = 24
+STARTUP_PER_ROBOT_S = 3.0
 # Before step 0 the world waits at most this long for the Rerun logger to subscribe.
 VIZ_WAIT_S = 15.0
 # After the run the logger gets this long to flush its sinks (it exits on its own).
@@ -90,8 +98,8 @@ def build_parser() -> argparse.ArgumentParser:
     group.add_argument(
         "--startup-timeout",
         type=float,
-        default=60.0,
-        help="seconds for every process to be ready (default: %(default)s)",
+        help="seconds for every process to be ready (default: 60, or 3 per robot past 20: "
+        "each agent process needs about 1.3 CPU-s to start)",
     )
     group.add_argument(
         "--mode",
@@ -194,11 +202,15 @@ def main(argv: list[str] | None = None) -> int:
         fail(str(exc))
     if args.transport == "inproc":
         return run_local(scenario, args.out, viz)
+    if args.startup_timeout is None:
+        args.startup_timeout = max(STARTUP_TIMEOUT_S, STARTUP_PER_ROBOT_S * scenario.robot_count)
     if args.startup_timeout <= 0:
         fail(f"--startup-timeout: must be > 0, got {args.startup_timeout}")
     try:
         keys = KeySpace(args.run_id or new_run_id(), args.prefix)
-        network = Network.from_args(args, lease_s=check_lease(args.lease))
+        network = Network.from_args(
+            args, robots=scenario.robot_count, lease_s=check_lease(args.lease)
+        )
     except WireError as exc:
         fail(str(exc))
     timing = ["--mode", args.mode, "--lease", f"{args.lease:g}"]
@@ -271,9 +283,22 @@ class Network:
     lease_s: float = DEFAULT_LEASE_S
 
     @classmethod
-    def from_args(cls, args: argparse.Namespace, *, lease_s: float = DEFAULT_LEASE_S) -> Network:
-        if args.router is not None:
-            ep = check_endpoint(args.router)
+    def from_args(
+        cls, args: argparse.Namespace, *, robots: int, lease_s: float = DEFAULT_LEASE_S
+    ) -> Network:
+        """From --router, --connect or --listen; with none of them, a peer mesh on loopback, or
+        past PEER_MESH_MAX_ROBOTS robots a router the world opens on loopback."""
+        router = args.router
+        no_network = args.router is None and args.connect is None and args.listen is None
+        if no_network and robots > PEER_MESH_MAX_ROBOTS:
+            router = f"tcp/127.0.0.1:{free_port()}"
+            print(
+                f"note: {robots} robots: every process joins a router at {router} (a peer "
+                f"mesh of more than {PEER_MESH_MAX_ROBOTS} agents is slow to form and to close)",
+                file=sys.stderr,
+            )
+        if router is not None:
+            ep = check_endpoint(router)
             return cls(("--router", ep), ("--connect", ep), "client", ep, lease_s)
         if args.connect is not None:
             ep = check_endpoint(args.connect)

@@ -28,7 +28,7 @@ from viz.runner import (
     fail,
     read_scenario_file,
 )
-from world.runtime import Inbox, Presence, config_from_args, open_session
+from world.runtime import Inbox, Presence, closing, config_from_args, open_session
 from world.scenario import Scenario
 from world.wire import (
     DropCounter,
@@ -57,7 +57,7 @@ def from_zenoh(args: argparse.Namespace, options: VizOptions, stop: Stop) -> int
     except zenoh.ZError as exc:
         log.error("cannot open a Zenoh session: %s", str(exc).split(" at ")[0])
         return EXIT_FAILED
-    with session:
+    with closing(session, log):
         return _run(session, keys, scenario, args, options, stop)
 
 

@@ -32,6 +32,7 @@ from world.runtime import (
     RunFailedError,
     StopFlag,
     StopRequestedError,
+    closing,
     open_session,
 )
 from world.scenario import Scenario
@@ -320,7 +321,7 @@ def run_world(
         return EXIT_FAILED
     code = EXIT_OK
     try:
-        with session:
+        with closing(session, log):
             world.run(session, startup_timeout_s=startup_timeout_s)
     except StopRequestedError as exc:
         log.warning("stopped by %s after %d of %d steps", exc, world.done, scenario.step_count)

@@ -6,6 +6,7 @@ import argparse
 import contextlib
 import json
 import logging
+import os
 import queue
 import re
 import signal
@@ -204,9 +205,39 @@ def signals_kill() -> Iterator[None]:
             signal.signal(signum, handler)
 
 
-def open_session(config: zenoh.Config) -> zenoh.Session:
+# Zenoh's runtimes (rx, tx, net, acc, app) all handed over to one worker thread, unless the
+# user set ZENOH_RUNTIME. An agent's rounds are a few small messages each; with one thread a
+# message wakes one thread instead of several. Measured: 10 agents at 5 Hz complete 39-42
+# generations per step instead of 35-37 (`python -m scripts.bench_realtime`).
+ONE_THREAD_RUNTIME = (
+    "(rx: (handover: app), tx: (handover: app), net: (handover: app), "
+    "acc: (handover: app), app: (worker_threads: 1))"
+)
+
+
+def open_session(config: zenoh.Config, *, one_zenoh_thread: bool = False) -> zenoh.Session:
+    """zenoh.open, with SIGINT/SIGTERM able to end a process stuck in it.
+
+    one_zenoh_thread: run Zenoh on one worker thread (ONE_THREAD_RUNTIME) unless the
+    environment says otherwise; it must come before the process's first session.
+    """
+    if one_zenoh_thread:
+        os.environ.setdefault("ZENOH_RUNTIME", ONE_THREAD_RUNTIME)
     with signals_kill():
         return zenoh.open(config)
+
+
+@contextlib.contextmanager
+def closing(session: zenoh.Session, log: logging.Logger) -> Iterator[zenoh.Session]:
+    """Use the session, then close it. A close that times out (peers gone at once, or a
+    loaded machine) is logged, not raised: the process's own outcome stands."""
+    try:
+        yield session
+    finally:
+        try:
+            session.close()
+        except zenoh.ZError as exc:
+            log.warning("the Zenoh session did not close cleanly: %s", str(exc).split(" at ")[0])
 
 
 # ---------------------------------------------------------------------------------------------

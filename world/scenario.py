@@ -23,6 +23,12 @@ from world.reference import CircleReference, Reference, WaypointReference
 PAPER_SCENARIO_FILE = Path(__file__).with_name("scenarios") / "paper.toml"
 
 
+def _read_only(*arrays: np.ndarray) -> tuple[np.ndarray, ...]:
+    for array in arrays:
+        array.setflags(write=False)
+    return arrays
+
+
 class ScenarioError(ValueError):
     """A scenario that cannot be run; the message names the key and the value."""
 
@@ -139,19 +145,31 @@ class Scenario:
         return mu
 
     def neighbor_table(self) -> tuple[np.ndarray, np.ndarray]:
-        """Padded neighbour lists: index (M, K) int and weight (M, K) in {0, 1}, K = max degree."""
-        width = max(1, max(len(n) for n in self.neighbors))
-        index = np.zeros((self.robot_count, width), dtype=np.intp)
-        weight = np.zeros((self.robot_count, width))
-        for j, nbrs in enumerate(self.neighbors):
-            index[j, : len(nbrs)] = nbrs
-            weight[j, : len(nbrs)] = 1.0
-        return index, weight
+        """Padded neighbour lists: index (M, K) int and weight (M, K) in {0, 1}, K = max degree.
+
+        Built once per scenario (every control step asks for it); the arrays are read-only.
+        """
+        cached = self.__dict__.get("_neighbor_table")
+        if cached is None:
+            width = max(1, max(len(n) for n in self.neighbors))
+            index = np.zeros((self.robot_count, width), dtype=np.intp)
+            weight = np.zeros((self.robot_count, width))
+            for j, nbrs in enumerate(self.neighbors):
+                index[j, : len(nbrs)] = nbrs
+                weight[j, : len(nbrs)] = 1.0
+            cached = _read_only(index, weight)
+            object.__setattr__(self, "_neighbor_table", cached)  # a cache, not a field
+        return cached
 
     def offsets_at(self, t_s: np.ndarray) -> np.ndarray:
         """Formation offsets in force at each time: (T,) -> (T, M, 2)."""
-        starts = np.array([p.start_s for p in self.formation])
-        table = np.array([p.offsets for p in self.formation], dtype=float)
+        cached = self.__dict__.get("_formation_table")
+        if cached is None:
+            starts = np.array([p.start_s for p in self.formation])
+            table = np.array([p.offsets for p in self.formation], dtype=float)
+            cached = _read_only(starts, table)
+            object.__setattr__(self, "_formation_table", cached)  # a cache, not a field
+        starts, table = cached
         phase = np.clip(np.searchsorted(starts, np.asarray(t_s), side="right") - 1, 0, None)
         return table[phase]
 
