@@ -31,7 +31,10 @@ from typing import Any
 
 import numpy as np
 
+from scripts.cli import fail
 from world.record import RunRecord
+from world.runtime import check_endpoint, check_lease
+from world.wire import WireError
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -141,6 +144,25 @@ def meets_full_rate(result: dict[str, Any]) -> bool:
     )
 
 
+def check_arguments(args: argparse.Namespace) -> None:
+    """Bad values end here with one line and exit code 2, not in a launched run."""
+    if args.duration <= 0:
+        fail(f"--duration: must be > 0 seconds, got {args.duration:g}")
+    if any(robots < 1 for robots in args.counts):
+        fail(f"--counts: every count must be >= 1, got {args.counts}")
+    if args.search_max < 0:
+        fail(f"--search-max: must be >= 0, got {args.search_max}")
+    if args.timeout <= 0:
+        fail(f"--timeout: must be > 0 seconds, got {args.timeout:g}")
+    try:
+        if args.lease is not None:
+            check_lease(args.lease)
+        if args.router is not None:
+            check_endpoint(args.router)
+    except WireError as exc:
+        fail(str(exc).replace("endpoint:", "--router:", 1))
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m scripts.bench_realtime", description=__doc__)
     parser.add_argument("--duration", type=float, default=6.0, help="simulated s per run")
@@ -154,6 +176,7 @@ def main(argv: list[str] | None = None) -> int:
         "--lease", type=float, metavar="S", help="measure a frozen agent's detection instead"
     )
     args = parser.parse_args(argv)
+    check_arguments(args)
     if args.lease is not None:
         print(json.dumps(frozen_agent(args.lease, args.timeout)), flush=True)
         return 0
