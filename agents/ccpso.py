@@ -152,11 +152,13 @@ def finish_step(
     plan: np.ndarray,
     opening_plan: np.ndarray,
     nbr_plans: np.ndarray,
-    generations: int,
+    generations: int | np.ndarray,
     repaired: np.ndarray,
     cost_history: np.ndarray,
 ) -> StepResult:
-    """The step's answer for plan (B, N, 2), judged against the neighbours' final bests."""
+    """The step's answer for plan (B, N, 2), judged against the neighbours' final bests.
+
+    generations: the generations run, or (B,) one count per robot (SQP: its iterations)."""
     nbh: Neighbourhood = neighbourhood(problem, nbr_plans)
     both = np.stack([plan, opening_plan], axis=1)
     residual = np.abs(terminal_lateral_error(problem, nbh, both))

@@ -81,3 +81,26 @@ def solve_step(
     if timing is not None:
         timing.compute_s = time.perf_counter() - start
     return result
+
+
+def solve_control_step(
+    scenario: Scenario,
+    problem: StepProblem,
+    previous_plans: np.ndarray,
+    rngs: list[np.random.Generator],
+    exchange: Exchange,
+    *,
+    optimizer: str | None = None,
+    stop_early: Callable[[int], bool] | None = None,
+    timing: StepTiming | None = None,
+) -> StepResult:
+    """One step with `optimizer` (default: the scenario's): CCPSO, or the SQP baseline, which
+    exchanges plans once per step and runs to convergence (no stop_early, no random stream).
+    In-process and in an agent process alike."""
+    if (optimizer or scenario.mpc.optimizer) == "sqp":
+        from agents.sqp import solve_step_sqp  # SciPy only where the baseline runs
+
+        return solve_step_sqp(scenario, problem, previous_plans, exchange, timing=timing)
+    return solve_step(
+        scenario, problem, previous_plans, rngs, exchange, stop_early=stop_early, timing=timing
+    )

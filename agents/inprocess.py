@@ -11,7 +11,7 @@ from collections.abc import Callable
 import numpy as np
 
 from agents.ccpso import StepResult
-from agents.controller import StepTiming, robot_rng, solve_step
+from agents.controller import StepTiming, robot_rng, solve_control_step
 from agents.problem import step_problem
 from world.plant import advance_plant
 from world.record import RunRecord, build_record, per_step_arrays
@@ -38,7 +38,6 @@ def run_inprocess(
     solver: str | None = None,
 ) -> RunRecord:
     """Run the scenario's closed loop in this process and return its record."""
-    solver = solver or scenario.mpc.optimizer
     robots = tuple(range(scenario.robot_count))
     steps, horizon = scenario.step_count, scenario.mpc.horizon_steps
     nbr_index, nbr_weight = scenario.neighbor_table()
@@ -54,12 +53,9 @@ def run_inprocess(
     for k in range(steps):
         problem = step_problem(scenario, k, states[k], robots)
         timing = StepTiming()
-        if solver == "sqp":
-            from agents.sqp import solve_step_sqp  # SciPy only where the baseline runs
-
-            result = solve_step_sqp(scenario, problem, previous, exchange, timing=timing)
-        else:
-            result = solve_step(scenario, problem, previous, rngs, exchange, timing=timing)
+        result = solve_control_step(
+            scenario, problem, previous, rngs, exchange, optimizer=solver, timing=timing
+        )
         plans[k] = result.plan
         inputs[k] = result.plan[:, 0]
         states[k + 1] = advance_plant(scenario, states[k], inputs[k])

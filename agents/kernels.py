@@ -46,7 +46,7 @@ def rollout_plan(state, plan, dt, x, y, theta, cos_theta, sin_theta):
 def _rollout_tail(plan, dt, x, y, theta, cos_theta, sin_theta, first):
     """Redo a rollout after plan[first, 1] changed: theta from first + 1 on, x, y from first + 2.
 
-    The same operations as _rollout, so the numbers are those of a rollout from scratch.
+    The same operations as rollout_plan, so the numbers are those of a rollout from scratch.
     """
     steps = plan.shape[0]
     for m in range(first, steps):

@@ -14,7 +14,7 @@ import numpy as np
 from numba import njit
 from scipy.optimize import minimize
 
-from agents.ccpso import StepResult, finish_step, shifted_plan
+from agents.ccpso import StepResult, box, finish_step, shifted_plan
 from agents.controller import Exchange, StepTiming
 from agents.kernels import rollout_plan, wrap_scalar
 from agents.problem import Neighbourhood, StepProblem, neighbourhood
@@ -81,8 +81,7 @@ def solve_step_sqp(
             count = min(width, len(solved.cost_history))
             history[b, :count] = solved.cost_history[:count]
     final_nbr_plans = exchange(1, plans)
-    result = finish_step(problem, plans, opening, final_nbr_plans, 0, repaired, history)
-    result = dataclasses.replace(result, generations=iterations)
+    result = finish_step(problem, plans, opening, final_nbr_plans, iterations, repaired, history)
     if timing is not None:
         timing.compute_s = time.perf_counter() - start
     return result
@@ -171,8 +170,7 @@ def solve_robot(
     iterate clipped into the box (SLSQP may step outside its bounds by round-off).
     """
     steps = warm_plan.shape[0]
-    lower = np.tile([0.0, -problem.omega_max_radps], steps)
-    upper = np.tile([problem.v_max_mps, problem.omega_max_radps], steps)
+    lower, upper = (np.tile(bound, steps) for bound in box(problem))
     oracle = _Oracle(problem, nbh)
     x0 = np.clip(warm_plan.reshape(-1), lower, upper)
     history: list[float] = []

@@ -133,22 +133,9 @@ def build_record(
     """Assemble a record; per_step holds the (K, M, ...) arrays named in RunRecord."""
     evaluation = evaluate_states(scenario, states)
     steps, robots = inputs.shape[:2]
-    defaults = {
-        "repaired": np.zeros((steps, robots), dtype=bool),
-        "generations": np.zeros((steps, robots), dtype=np.int64),
-        "terminal_residual": np.full((steps, robots), np.nan),
-        "opening_residual": np.full((steps, robots), np.nan),
-        "cost": np.full((steps, robots), np.nan),
-        "cost_history": np.full((steps, robots, scenario.ccpso.generations), np.nan),
-        "compute_s": np.zeros((steps, robots)),
-        "deadline_met": np.ones((steps, robots), dtype=bool),
-        "stale_bests": np.zeros((steps, robots), dtype=np.int64),
-        "input_missing": np.zeros((steps, robots), dtype=bool),
-    }
-    unknown = set(per_step) - set(defaults)
-    if unknown:
-        raise KeyError(f"not record fields: {sorted(unknown)}")
-    defaults.update(per_step)
+    fields = set(per_step_arrays(0, 0, 0))
+    if set(per_step) != fields:
+        raise KeyError(f"per_step must hold exactly {sorted(fields)}, got {sorted(per_step)}")
     return RunRecord(
         t=np.arange(steps + 1) * scenario.run.dt_s,
         states=states,
@@ -163,7 +150,7 @@ def build_record(
         injected_delays=_or_zeros(injected_delays, robots, np.int64),
         tick_late_s=_or_zeros(tick_late_s, steps, np.float64),
         scenario=scenario.to_json(),
-        **defaults,
+        **per_step,
     )
 
 
