@@ -23,8 +23,9 @@ import numpy as np
 import zenoh
 
 from agents.ccpso import StepResult
-from agents.controller import Exchange, StepTiming, robot_rng, solve_step
-from agents.problem import StepProblem, step_problem
+from agents.controller import Exchange, StepTiming, robot_rng, solve_control_step, solve_step
+from agents.problem import step_problem
+from world.plant import aged_plan
 from world.runtime import (
     EXIT_BAD_INPUT,
     EXIT_FAILED,
@@ -44,6 +45,7 @@ from world.wire import (
     DropCounter,
     KeySpace,
     Limits,
+    StaleStepError,
     StateMessage,
     StepReport,
     WireError,
@@ -246,13 +248,7 @@ class Mailbox:
         if newest is None:
             return np.zeros((self.limits.horizon_steps, 2))
         k, _, plan = newest
-        if k == self.step:
-            return plan
-        shifted = np.zeros_like(plan)
-        age = self.step - k
-        if age < len(plan):
-            shifted[: len(plan) - age] = plan[age:]
-        return shifted
+        return aged_plan(plan, self.step - k)
 
     def next_step(self) -> None:
         self.state_msgs.pop(self.step, None)
@@ -315,7 +311,7 @@ class Mailbox:
                 if best.number >= self.number:
                     self.bests[(best.number, sender)] = best.plan
         except WireError as exc:
-            if str(exc).startswith("stale: step"):
+            if isinstance(exc, StaleStepError):
                 self.ignored_stale += 1  # sent before its sender knew the step was over
             self.drops.drop(key, exc)
 
@@ -502,11 +498,7 @@ def _steps(
             continue
         mailbox.in_step = True
         if previous_step >= 0 and k - previous_step > 1:  # missed steps: the world ran the tail
-            age = k - previous_step - 1
-            shifted = np.zeros_like(previous)
-            if age < horizon:
-                shifted[:, : horizon - age] = previous[:, age:]
-            previous = shifted
+            previous = aged_plan(previous, k - previous_step - 1)
         try:
             states = mailbox.wait_states(known)
             problem = step_problem(scenario, k, states, (robot,))
@@ -519,14 +511,14 @@ def _steps(
             if clock is not None:
                 clock.begin(mailbox.deadline)
                 exchange = clock.timed(exchange)
-            result = _solve(
+            result = solve_control_step(
                 scenario,
                 problem,
                 previous,
                 rngs,
                 exchange,
-                timing,
-                None if clock is None else clock.stop_early,
+                stop_early=None if clock is None else clock.stop_early,
+                timing=timing,
             )
         except ResyncError:
             log.warning("step %d abandoned: the world is at a later step", k)
@@ -537,14 +529,7 @@ def _steps(
             mailbox.deadline is None
             or time.perf_counter() <= mailbox.deadline + mailbox.options.margin_s
         )
-        report = _report(k, robot, result, timing, mailbox.drops.total)
-        report = dataclasses.replace(
-            report,
-            deadline_met=met,
-            stale_bests=mailbox.stale,
-            injected_drops=best_pub.drops,
-            injected_delays=best_pub.delays,
-        )
+        report = _report(k, robot, result, timing, mailbox, best_pub, deadline_met=met)
         report_pub.put(encode_report(report))
         if clock is not None:
             clock.reported()
@@ -615,26 +600,16 @@ def warm_up(scenario: Scenario, robot: int) -> None:
     solve_step(short, problem, np.zeros((1, horizon, 2)), rng, no_neighbours)
 
 
-def _solve(
-    scenario: Scenario,
-    problem: StepProblem,
-    previous: np.ndarray,
-    rngs: list[np.random.Generator],
-    exchange: Exchange,
+def _report(
+    k: int,
+    robot: int,
+    result: StepResult,
     timing: StepTiming,
-    stop_early: Callable[[int], bool] | None = None,
-) -> StepResult:
-    """CCPSO or the SQP baseline, as the scenario says (the same dispatch as in-process)."""
-    if scenario.mpc.optimizer == "sqp":
-        from agents.sqp import solve_step_sqp  # SciPy only where the baseline runs
-
-        return solve_step_sqp(scenario, problem, previous, exchange, timing=timing)
-    return solve_step(
-        scenario, problem, previous, rngs, exchange, stop_early=stop_early, timing=timing
-    )
-
-
-def _report(k: int, robot: int, result: StepResult, timing: StepTiming, dropped: int) -> StepReport:
+    mailbox: Mailbox,
+    best_pub: FaultyPublisher,
+    *,
+    deadline_met: bool,
+) -> StepReport:
     return StepReport(
         k=k,
         robot=robot,
@@ -647,5 +622,9 @@ def _report(k: int, robot: int, result: StepResult, timing: StepTiming, dropped:
         cost=float(result.cost[0]),
         cost_history=result.cost_history[0],
         compute_s=timing.compute_s,
-        dropped_messages=dropped,
+        dropped_messages=mailbox.drops.total,
+        deadline_met=deadline_met,
+        stale_bests=mailbox.stale,
+        injected_drops=best_pub.drops,
+        injected_delays=best_pub.delays,
     )

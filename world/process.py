@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from world.plant import advance_plant
+from world.plant import advance_plant, aged_plan
 from world.record import RunRecord, build_record, per_step_arrays
 from world.runtime import (
     EXIT_FAILED,
@@ -41,6 +41,7 @@ from world.wire import (
     DropCounter,
     KeySpace,
     Limits,
+    StaleStepError,
     StepReport,
     WireError,
     decode_report,
@@ -60,9 +61,7 @@ def tail_input(plan: np.ndarray, age: int) -> tuple[np.ndarray, np.ndarray]:
     """What a robot without a report applies `age` >= 1 steps after its last plan (N, 2) was
     made: that plan's input of step `age`, or a stop past its end; and the rest of it, shifted
     and padded with stops, as the step's plan (N, 2)."""
-    shifted = np.zeros_like(plan)
-    if age < len(plan):
-        shifted[: len(plan) - age] = plan[age:]
+    shifted = aged_plan(plan, age)
     return shifted[0].copy(), shifted
 
 
@@ -291,7 +290,7 @@ class World:
             if robot in self.reports:
                 raise WireError(f"a second report for step {step}")
         except WireError as exc:
-            if self.running and str(exc).startswith("stale"):
+            if self.running and isinstance(exc, StaleStepError):
                 self.late_reports += 1  # after its deadline, or from a robot that froze
             self.drops.drop(source, exc)
             return

@@ -48,6 +48,10 @@ class WireError(ValueError):
     """A key, payload or endpoint that cannot be used; the message says why."""
 
 
+class StaleStepError(WireError):
+    """A message of a step the receiver has already left (a late or resumed sender)."""
+
+
 class Payload(Protocol):
     """bytes, or a zenoh.ZBytes (sized, copied out only after the size check)."""
 
@@ -149,7 +153,7 @@ class KeySpace:
         if parts == ["alive", "viz"]:
             return ("viz", None)
         robot = len(parts) == 3 and parts[0] in ("alive", "ready") and parts[1] == "robot"
-        if robot and parts[2].isdigit() and len(parts[2]) <= 6:
+        if robot and re.fullmatch(r"[0-9]{1,6}", parts[2]):
             return (parts[0], int(parts[2]))
         return None
 
@@ -626,8 +630,10 @@ def _bool(msg: dict[str, Any], key: str) -> bool:
 
 def _step(msg: dict[str, Any], last: int, expected: int, *, ahead: int = 0) -> int:
     k = _int(msg, "k", 0, last)
-    if not expected <= k <= expected + ahead:
-        raise WireError(f"{'stale' if k < expected else 'ahead'}: step {k}, expected {expected}")
+    if k < expected:
+        raise StaleStepError(f"stale: step {k}, expected {expected}")
+    if k > expected + ahead:
+        raise WireError(f"ahead: step {k}, expected {expected}")
     return k
 
 
