@@ -10,6 +10,7 @@ from world.runtime import (
     EXIT_BAD_INPUT,
     StopFlag,
     add_session_arguments,
+    check_agent_timing,
     config_from_args,
     setup_logging,
 )
@@ -60,12 +61,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.robot < 0:
             raise WireError(f"--robot: must be >= 0, got {args.robot}")
-        if args.startup_timeout <= 0:
+        if not args.startup_timeout > 0:
             raise WireError(f"--startup-timeout: must be > 0, got {args.startup_timeout}")
-        if not 0 <= args.margin < 10:
-            raise WireError(f"--margin: must be in [0, 10) seconds, got {args.margin}")
-        if args.round_budget is not None and not 0 <= args.round_budget <= 60:
-            raise WireError(f"--round-budget: must be in [0, 60] seconds, got {args.round_budget}")
+        check_agent_timing(args.margin, args.round_budget)
         keys = KeySpace(args.run_id, args.prefix)
         config = config_from_args(
             args,

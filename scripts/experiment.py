@@ -19,7 +19,13 @@ from typing import Any
 
 import numpy as np
 
-from scripts.cli import ProgressBar, add_scenario_arguments, fail, scenario_from_args
+from scripts.cli import (
+    ProgressBar,
+    add_scenario_arguments,
+    check_writable_folder,
+    fail,
+    scenario_from_args,
+)
 from world.convergence import (
     THRESHOLD,
     judge_run,
@@ -366,11 +372,9 @@ def _cases(text: str) -> list[str]:
 def _writable(out: Path) -> None:
     try:
         out.mkdir(parents=True, exist_ok=True)
-        probe = out / ".write-probe"
-        probe.write_text("")
-        probe.unlink()
     except OSError as exc:
         fail(f"--out: cannot write to {str(out)!r}: {exc.strerror or exc}")
+    check_writable_folder(out, "--out")
 
 
 def main(argv: list[str] | None = None) -> int:

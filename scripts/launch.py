@@ -27,7 +27,13 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from scripts.cli import ProgressBar, add_scenario_arguments, fail, scenario_from_args
+from scripts.cli import (
+    ProgressBar,
+    add_scenario_arguments,
+    check_writable_folder,
+    fail,
+    scenario_from_args,
+)
 from viz.options import VizOptions, VizOptionsError, add_viz_arguments, logger_argv
 from viz.options import viz_options_from_args as parse_viz_options
 from world.record import RunRecord
@@ -39,6 +45,7 @@ from world.runtime import (
     EXIT_STOPPED,
     Presence,
     StopFlag,
+    check_agent_timing,
     check_endpoint,
     check_lease,
     session_config,
@@ -196,6 +203,9 @@ def main(argv: list[str] | None = None) -> int:
     scenario = with_fault_args(scenario_from_args(args), args)
     if not args.out.parent.exists():
         fail(f"--out: folder {str(args.out.parent)!r} does not exist")
+    if args.out.is_dir():
+        fail(f"--out: {str(args.out)!r} is a folder; give the record's file name")
+    check_writable_folder(args.out.parent, "--out")
     try:
         viz = parse_viz_options(args)
     except VizOptionsError as exc:
@@ -204,9 +214,10 @@ def main(argv: list[str] | None = None) -> int:
         return run_local(scenario, args.out, viz)
     if args.startup_timeout is None:
         args.startup_timeout = max(STARTUP_TIMEOUT_S, STARTUP_PER_ROBOT_S * scenario.robot_count)
-    if args.startup_timeout <= 0:
+    if not args.startup_timeout > 0:
         fail(f"--startup-timeout: must be > 0, got {args.startup_timeout}")
     try:
+        check_agent_timing(args.margin, args.round_budget)
         keys = KeySpace(args.run_id or new_run_id(), args.prefix)
         network = Network.from_args(
             args, robots=scenario.robot_count, lease_s=check_lease(args.lease)

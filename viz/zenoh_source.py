@@ -49,7 +49,7 @@ def from_zenoh(args: argparse.Namespace, options: VizOptions, stop: Stop) -> int
         config = config_from_args(args, listen_default=None, peer_default=None)
     except WireError as exc:
         fail(str(exc))
-    if args.startup_timeout <= 0:
+    if not args.startup_timeout > 0:
         fail(f"--startup-timeout: must be > 0, got {args.startup_timeout}")
     scenario = read_scenario_file(args.scenario) if args.scenario is not None else None
     try:

@@ -97,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
     scenario = read_scenario(args)
     if not args.out.parent.exists():
         fail(f"--out: folder {str(args.out.parent)!r} does not exist")
-    if args.startup_timeout <= 0:
+    if not args.startup_timeout > 0:
         fail(f"--startup-timeout: must be > 0, got {args.startup_timeout}")
     if not 0 <= args.wait_viz <= 600:
         fail(f"--wait-viz: must be in [0, 600] seconds, got {args.wait_viz}")

@@ -117,6 +117,14 @@ def add_session_arguments(
     )
 
 
+def check_agent_timing(margin_s: float | None, round_budget_s: float | None) -> None:
+    """An agent's --margin and --round-budget (None: not given)."""
+    if margin_s is not None and not 0 <= margin_s < 10:
+        raise WireError(f"--margin: must be in [0, 10) seconds, got {margin_s}")
+    if round_budget_s is not None and not 0 <= round_budget_s <= 60:
+        raise WireError(f"--round-budget: must be in [0, 60] seconds, got {round_budget_s}")
+
+
 def check_lease(lease_s: float) -> float:
     if not 0.1 <= lease_s <= 600:
         raise WireError(f"--lease: must be in [0.1, 600] seconds, got {lease_s}")

@@ -7,6 +7,7 @@ A bad file raises ScenarioError naming the key and the value; nothing here asser
 from __future__ import annotations
 
 import dataclasses
+import functools
 import itertools
 import json
 import math
@@ -23,7 +24,7 @@ from world.reference import CircleReference, Reference, WaypointReference
 PAPER_SCENARIO_FILE = Path(__file__).with_name("scenarios") / "paper.toml"
 
 
-def _read_only(*arrays: np.ndarray) -> tuple[np.ndarray, ...]:
+def _read_only(*arrays: np.ndarray) -> Any:
     for array in arrays:
         array.setflags(write=False)
     return arrays
@@ -149,29 +150,30 @@ class Scenario:
 
         Built once per scenario (every control step asks for it); the arrays are read-only.
         """
-        cached = self.__dict__.get("_neighbor_table")
-        if cached is None:
-            width = max(1, max(len(n) for n in self.neighbors))
-            index = np.zeros((self.robot_count, width), dtype=np.intp)
-            weight = np.zeros((self.robot_count, width))
-            for j, nbrs in enumerate(self.neighbors):
-                index[j, : len(nbrs)] = nbrs
-                weight[j, : len(nbrs)] = 1.0
-            cached = _read_only(index, weight)
-            object.__setattr__(self, "_neighbor_table", cached)  # a cache, not a field
-        return cached
+        return self._neighbor_table
 
     def offsets_at(self, t_s: np.ndarray) -> np.ndarray:
         """Formation offsets in force at each time: (T,) -> (T, M, 2)."""
-        cached = self.__dict__.get("_formation_table")
-        if cached is None:
-            starts = np.array([p.start_s for p in self.formation])
-            table = np.array([p.offsets for p in self.formation], dtype=float)
-            cached = _read_only(starts, table)
-            object.__setattr__(self, "_formation_table", cached)  # a cache, not a field
-        starts, table = cached
+        starts, table = self._formation_table
         phase = np.clip(np.searchsorted(starts, np.asarray(t_s), side="right") - 1, 0, None)
         return table[phase]
+
+    @functools.cached_property
+    def _neighbor_table(self) -> tuple[np.ndarray, np.ndarray]:
+        width = max(1, max(len(n) for n in self.neighbors))
+        index = np.zeros((self.robot_count, width), dtype=np.intp)
+        weight = np.zeros((self.robot_count, width))
+        for j, nbrs in enumerate(self.neighbors):
+            index[j, : len(nbrs)] = nbrs
+            weight[j, : len(nbrs)] = 1.0
+        return _read_only(index, weight)
+
+    @functools.cached_property
+    def _formation_table(self) -> tuple[np.ndarray, np.ndarray]:
+        """Each phase's start time (P,) and offsets (P, M, 2)."""
+        starts = np.array([p.start_s for p in self.formation])
+        table = np.array([p.offsets for p in self.formation], dtype=float)
+        return _read_only(starts, table)
 
     def horizon_times(self, k: int) -> np.ndarray:
         """(N + 1,) t_k + m dt for m = 0..N."""
@@ -223,6 +225,11 @@ def _lists(d: dict[str, Any]) -> dict[str, Any]:
 # ---------------------------------------------------------------------------------------------
 # Building a scenario from plain data (TOML, JSON, overrides)
 
+# Upper bounds that keep the arrays a run allocates within memory: a run's steps, and the
+# particles, generations and horizon steps of a robot.
+MAX_STEPS = 1_000_000
+MAX_COUNT = 100_000
+
 _TABLES = ("run", "model", "mpc", "ccpso", "robots", "reference", "formation", "faults")
 
 
@@ -233,6 +240,8 @@ def load_scenario(path: str | Path) -> Scenario:
         text = path.read_text()
     except OSError as exc:
         raise ScenarioError(f"cannot read scenario file {str(path)!r}: {exc.strerror}") from None
+    except UnicodeDecodeError:
+        raise ScenarioError(f"{path}: not a text file (not UTF-8)") from None
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -244,11 +253,17 @@ def load_scenario(path: str | Path) -> Scenario:
 
 
 def scenario_from_json(text: str) -> Scenario:
-    return scenario_from_dict(json.loads(text))
+    try:
+        data = json.loads(text)
+    except (ValueError, RecursionError) as exc:  # JSONDecodeError is a ValueError
+        raise ScenarioError(f"not valid JSON: {type(exc).__name__}") from None
+    return scenario_from_dict(data)
 
 
 def scenario_from_dict(data: Mapping[str, Any]) -> Scenario:
     """Validate plain data in the TOML file's shape and build a Scenario."""
+    if not isinstance(data, Mapping):
+        raise ScenarioError(f"a scenario must be a table of tables, got {type(data).__name__}")
     _no_unknown(data, _TABLES, "")
     run = _dataclass_from(RunConfig, _table(data, "run"), "run")
     model = _dataclass_from(ModelConfig, _table(data, "model"), "model")
@@ -402,9 +417,15 @@ def _coerce(value: Any, default: Any, key: str) -> Any:
 def _number(value: Any, key: str) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise ScenarioError(f"{key}: must be a number, got {value!r}")
-    if not math.isfinite(value):
+    try:
+        number = float(value)
+    except OverflowError:
+        raise ScenarioError(
+            f"{key}: must be finite, got an integer of {len(str(value))} digits"
+        ) from None
+    if not math.isfinite(number):
         raise ScenarioError(f"{key}: must be finite, got {value!r}")
-    return float(value)
+    return number
 
 
 def _positive(value: float, key: str) -> None:
@@ -418,6 +439,11 @@ def _check_run(run: RunConfig) -> None:
     _positive(run.dt_s, "run.dt_s")
     _positive(run.duration_s, "run.duration_s")
     steps = run.duration_s / run.dt_s
+    if not steps <= MAX_STEPS:
+        raise ScenarioError(
+            f"run.duration_s: at most {MAX_STEPS} steps of dt_s = {run.dt_s}, "
+            f"got {run.duration_s!r} s"
+        )
     if abs(steps - round(steps)) > 1e-9 * max(1.0, steps):
         raise ScenarioError(
             f"run.duration_s: must be a whole number of steps of dt_s = {run.dt_s}, "
@@ -435,6 +461,8 @@ def _check_model(model: ModelConfig) -> None:
 def _check_mpc(mpc: MpcConfig) -> None:
     if mpc.horizon_steps < 1:
         raise ScenarioError(f"mpc.horizon_steps: must be >= 1, got {mpc.horizon_steps!r}")
+    if mpc.horizon_steps > MAX_COUNT:
+        raise ScenarioError(f"mpc.horizon_steps: at most {MAX_COUNT}, got {mpc.horizon_steps!r}")
     if not all(q > 0 for q in mpc.q):
         raise ScenarioError(f"mpc.q: every weight must be > 0, got {list(mpc.q)!r}")
     if not all(r >= 0 for r in mpc.r):
@@ -446,8 +474,12 @@ def _check_mpc(mpc: MpcConfig) -> None:
 def _check_ccpso(c: CcpsoConfig) -> None:
     if c.particles < 1:
         raise ScenarioError(f"ccpso.particles: must be >= 1, got {c.particles!r}")
+    if c.particles > MAX_COUNT:
+        raise ScenarioError(f"ccpso.particles: at most {MAX_COUNT}, got {c.particles!r}")
     if c.generations < 1:
         raise ScenarioError(f"ccpso.generations: must be >= 1, got {c.generations!r}")
+    if c.generations > MAX_COUNT:
+        raise ScenarioError(f"ccpso.generations: at most {MAX_COUNT}, got {c.generations!r}")
     if c.w_min < 0 or c.w_max < 0:
         raise ScenarioError(f"ccpso.w_min, w_max: must be >= 0, got {c.w_min!r}, {c.w_max!r}")
     if c.w_min > c.w_max:
