@@ -22,6 +22,7 @@ from pathlib import Path
 import zenoh
 
 from agents.inprocess import run_inprocess
+from scripts.cli import check_duration
 from scripts.launch import PROJECT_ROOT, free_port
 from world.record import RunRecord
 from world.runtime import Presence, session_config
@@ -123,6 +124,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     args = parser.parse_args(argv)
+    check_duration(args.duration)
     results = bench_distributed(args.duration)
     if args.json:
         print(json.dumps(results, indent=2))

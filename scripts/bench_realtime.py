@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from scripts.cli import fail
+from scripts.cli import check_duration, fail, find_child
 from world.record import RunRecord
 from world.runtime import check_endpoint, check_lease
 from world.wire import WireError
@@ -95,7 +95,9 @@ def frozen_agent(lease_s: float, timeout_s: float) -> dict[str, Any]:
             text += chunk.decode(errors="replace")
             steps = [int(n) for n in re.findall(r"\] (\d+)/", text)]
             if stopped_at is None and steps and steps[-1] >= 15:
-                victim = _agent_pid(proc.pid, 1)
+                victim = find_child(proc.pid, "--robot\x001\x00")
+                if victim is None:
+                    break
                 os.kill(victim, signal.SIGSTOP)
                 stopped_at = time.perf_counter()
             if stopped_at is not None and detected_at is None and "robot 1 left" in text:
@@ -122,20 +124,6 @@ def frozen_agent(lease_s: float, timeout_s: float) -> dict[str, Any]:
     }
 
 
-def _agent_pid(launcher: int, robot: int) -> int:
-    marker = f"--robot\x00{robot}\x00"
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                stat = (entry / "stat").read_text()
-                cmdline = (entry / "cmdline").read_text()
-            except OSError:
-                continue
-            if int(stat.rsplit(")", 1)[1].split()[1]) == launcher and marker in cmdline:
-                return int(entry.name)
-    raise RuntimeError(f"no agent {robot} under the launcher {launcher}")
-
-
 def meets_full_rate(result: dict[str, Any]) -> bool:
     return (
         "failed" not in result
@@ -146,13 +134,12 @@ def meets_full_rate(result: dict[str, Any]) -> bool:
 
 def check_arguments(args: argparse.Namespace) -> None:
     """Bad values end here with one line and exit code 2, not in a launched run."""
-    if args.duration <= 0:
-        fail(f"--duration: must be > 0 seconds, got {args.duration:g}")
+    check_duration(args.duration)
     if any(robots < 1 for robots in args.counts):
         fail(f"--counts: every count must be >= 1, got {args.counts}")
     if args.search_max < 0:
         fail(f"--search-max: must be >= 0, got {args.search_max}")
-    if args.timeout <= 0:
+    if not args.timeout > 0:
         fail(f"--timeout: must be > 0 seconds, got {args.timeout:g}")
     try:
         if args.lease is not None:

@@ -18,7 +18,6 @@ import contextlib
 import os
 import resource
 import signal
-import socket
 import statistics
 import subprocess
 import sys
@@ -32,19 +31,17 @@ import numpy as np
 import rerun_cli
 
 from agents.inprocess import run_inprocess
+from scripts.cli import check_duration, fail
+from scripts.launch import free_port
 from viz.live import LoggerProcess
 from viz.options import VizOptions
+from viz.sinks import wait_listening
 from world.record import RunRecord
 from world.scenario import default_scenario, with_overrides
 from world.telemetry import telemetry_from_record
 
 RERUN = Path(rerun_cli.__file__).with_name("rerun")
-
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
+VIEWER_START_S = 30.0
 
 
 @contextlib.contextmanager
@@ -56,13 +53,10 @@ def windowless_viewer() -> Iterator[tuple[subprocess.Popen[bytes], str]]:
         stderr=subprocess.DEVNULL,
         start_new_session=True,
     )
+    url = f"rerun+http://127.0.0.1:{port}/proxy"
     try:
-        while True:
-            with socket.socket() as sock:
-                if sock.connect_ex(("127.0.0.1", port)) == 0:
-                    break
-            time.sleep(0.05)
-        yield proc, f"rerun+http://127.0.0.1:{port}/proxy"
+        wait_listening(url, VIEWER_START_S)
+        yield proc, url
     finally:
         with contextlib.suppress(ProcessLookupError):
             os.killpg(proc.pid, signal.SIGKILL)
@@ -191,6 +185,16 @@ def main(argv: list[str] | None = None) -> int:
     m.add_argument("--rate", type=float, default=200.0, help="steps per second fed")
     m.add_argument("--stop-viewer-at", type=int, default=1500, help="SIGSTOP the viewer here")
     args = parser.parse_args(argv)
+    if args.what == "wall":
+        check_duration(args.duration)
+        if args.repeats < 1:
+            fail(f"--repeats: must be >= 1, got {args.repeats}")
+    else:
+        if args.steps < 1:
+            fail(f"--steps: must be >= 1, got {args.steps}")
+        if not args.rate > 0:
+            fail(f"--rate: must be > 0 steps per second, got {args.rate}")
+        check_duration(args.steps * 0.2, "--steps")
     if args.what == "wall":
         wall(args.duration, args.repeats)
     else:

@@ -25,6 +25,30 @@ def fail(message: str) -> NoReturn:
     raise SystemExit(EXIT_BAD_INPUT)
 
 
+def find_child(parent: int, marker: str) -> int | None:
+    """The pid of a child process of `parent` whose command line contains `marker` (arguments
+    are NUL-separated there, e.g. "--robot\x001\x00"), or None."""
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / "stat").read_text()
+            cmdline = (entry / "cmdline").read_text()
+        except OSError:
+            continue
+        if int(stat.rsplit(")", 1)[1].split()[1]) == parent and marker in cmdline:
+            return int(entry.name)
+    return None
+
+
+def check_duration(duration_s: float, option: str = "--duration") -> None:
+    """Fail (exit 2) unless the paper's scenario can run for duration_s (> 0, whole steps)."""
+    try:
+        with_overrides(default_scenario(), duration_s=duration_s)
+    except ScenarioError as exc:
+        fail(f"{option}: {exc}")
+
+
 def check_writable_folder(folder: Path, option: str) -> None:
     """Fail (exit 2) unless a file can be written in `folder`: before a run, not after it."""
     probe = folder / ".ccmpc-write-probe"

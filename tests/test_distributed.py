@@ -21,6 +21,7 @@ from pathlib import Path
 import pytest
 
 from agents.inprocess import run_inprocess
+from scripts.cli import find_child
 from world.record import RunRecord
 from world.scenario import Scenario, load_scenario, with_overrides
 
@@ -361,18 +362,9 @@ def test_a_killed_agent_is_named_and_the_launcher_exits_nonzero(tmp_path: Path) 
 
 def child_pid(parent: int, marker: str) -> int:
     """The pid of the child of `parent` whose command line contains `marker`."""
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            stat = (entry / "stat").read_text()
-            cmdline = (entry / "cmdline").read_text()
-        except OSError:
-            continue
-        ppid = int(stat.rsplit(")", 1)[1].split()[1])
-        if ppid == parent and marker in cmdline:
-            return int(entry.name)
-    raise AssertionError(f"no child of {parent} with {marker!r}")
+    pid = find_child(parent, marker)
+    assert pid is not None, f"no child of {parent} with {marker!r}"
+    return pid
 
 
 # ---------------------------------------------------------------------------------------------

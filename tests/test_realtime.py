@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from scripts.cli import find_child
 from tests.test_distributed import (
     Stderr,
     child_pid,
@@ -64,14 +65,6 @@ def launch(tmp_path: Path, *extra: str):
         *extra,
     )
     return proc, Stderr(proc), out
-
-
-def any_child(parent: int, marker: str) -> bool:
-    try:
-        child_pid(parent, marker)
-    except AssertionError:
-        return False
-    return True
 
 
 def complete(record: RunRecord, steps: int) -> None:
@@ -179,7 +172,7 @@ def test_a_signal_ends_a_realtime_run_within_5_s_with_a_complete_record_and_a_va
     if state == "starting":
         # Once the launcher has started its children, which are importing or connecting.
         deadline = time.perf_counter() + 60
-        while not any_child(proc.pid, "agents"):
+        while find_child(proc.pid, "agents") is None:
             assert time.perf_counter() < deadline and proc.poll() is None, stderr.text[-2000:]
             time.sleep(0.05)
     else:

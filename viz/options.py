@@ -57,10 +57,14 @@ class VizOptions:
         for name, port in (("--grpc-port", self.grpc_port), ("--web-port", self.web_port)):
             if not 1 <= port <= 65535:
                 raise VizOptionsError(f"{name}: must be in 1..65535, got {port!r}")
-        if self.viewer and self.serve_web and self.grpc_port == DEFAULT_GRPC_PORT:
+        if self.viewer and self.serve_web:
             raise VizOptionsError(
-                "--viewer and --serve-web: both would use gRPC port "
-                f"{DEFAULT_GRPC_PORT}; give --grpc-port for the web viewer's server"
+                f"--viewer and --serve-web: both would use gRPC port {self.grpc_port} (the "
+                "native viewer and the web viewer's server take the same one); choose one"
+            )
+        if self.serve_web and self.grpc_port == self.web_port:
+            raise VizOptionsError(
+                f"--grpc-port and --web-port: must differ, both are {self.grpc_port}"
             )
 
     @property

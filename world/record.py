@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import zipfile
 from dataclasses import dataclass, fields
 from pathlib import Path
 
@@ -65,15 +66,26 @@ class RunRecord:
 
     @classmethod
     def load(cls, path: str | Path) -> RunRecord:
-        with np.load(path, allow_pickle=False) as data:
-            values = {f.name: data[f.name] for f in fields(cls) if f.name in data}
+        """Read a run.npz; a file that is not one raises ValueError naming what is wrong."""
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                values = {f.name: data[f.name] for f in fields(cls) if f.name in data}
+        except (zipfile.BadZipFile, EOFError) as exc:
+            raise ValueError(f"not an .npz archive ({exc})") from None
+        missing = sorted({"states", "inputs", "scenario"} - set(values))
+        if missing:
+            raise ValueError(f"not a run record: no {', '.join(missing)}")
         # Records written before the fault fields existed: no faults, no lateness.
         robots = values["states"].shape[1]
         values.setdefault("injected_drops", np.zeros(robots, dtype=np.int64))
         values.setdefault("injected_delays", np.zeros(robots, dtype=np.int64))
         values.setdefault("tick_late_s", np.zeros(len(values["inputs"])))
         values["scenario"] = str(values["scenario"])
-        return cls(**values)
+        try:
+            return cls(**values)
+        except TypeError:
+            absent = sorted(f.name for f in fields(cls) if f.name not in values)
+            raise ValueError(f"not a run record: no {', '.join(absent)}") from None
 
     def resolved_scenario(self) -> Scenario:
         return scenario_from_json(self.scenario)
