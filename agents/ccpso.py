@@ -12,13 +12,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agents.kernels import pso_move
+from agents.kernels import generation_batch, rollout_batch
 from agents.problem import (
     Neighbourhood,
     StepProblem,
     neighbourhood,
     plan_costs,
-    repair_and_cost,
     terminal_lateral_error,
 )
 from world.scenario import CcpsoConfig
@@ -31,6 +30,8 @@ class Swarm:
     position, velocity, best_position: (B, P, N, 2) [v, omega];
     best_cost, best_ok: (B, P); global_best: (B, N, 2); global_cost, global_ok: (B,).
     ok means the plan passed the repair (always False with repair off).
+    rollout, best_rollout: (B, P, 5, N + 1), global_rollout: (B, 5, N + 1) the Euler rollouts
+    (x, y, theta, cos theta, sin theta) of the evaluated particles and of the bests.
     """
 
     position: np.ndarray
@@ -42,6 +43,9 @@ class Swarm:
     global_cost: np.ndarray
     global_ok: np.ndarray
     generation: int
+    rollout: np.ndarray
+    best_rollout: np.ndarray
+    global_rollout: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -86,7 +90,9 @@ def init_swarm(problem: StepProblem, uniform: np.ndarray, warm_plan: np.ndarray 
     position = lower + uniform * (upper - lower)
     if warm_plan is not None:
         position[:, 0] = np.clip(warm_plan, lower, upper)
-    batch, particles = position.shape[:2]
+    batch, particles, steps = position.shape[:3]
+    best_rollout = np.empty((batch, particles, 5, steps + 1))
+    rollout_batch(problem.state, position, problem.dt_s, best_rollout)
     return Swarm(
         position=position,
         velocity=np.zeros_like(position),
@@ -97,6 +103,9 @@ def init_swarm(problem: StepProblem, uniform: np.ndarray, warm_plan: np.ndarray 
         global_cost=np.full(batch, np.inf),
         global_ok=np.zeros(batch, dtype=bool),
         generation=0,
+        rollout=np.empty_like(best_rollout),
+        best_rollout=best_rollout,
+        global_rollout=best_rollout[:, 0].copy(),
     )
 
 
@@ -114,35 +123,44 @@ def run_generation(
     Repairs every particle (when on; it keeps its repaired position), evaluates it, updates
     personal and global bests, then moves the particles by (9) with the inertia weight (17).
     """
-    nbh = neighbourhood(problem, nbr_plans)
-    if config.repair:
-        ok, cost = repair_and_cost(problem, nbh, swarm.position, config.at_target_m)
-    else:
-        ok = np.zeros(swarm.position.shape[:2], dtype=bool)
-        cost = plan_costs(problem, nbh, swarm.position)
-    if config.reevaluate_bests and swarm.generation > 0:
-        swarm.best_cost = plan_costs(problem, nbh, swarm.best_position)
-        swarm.global_cost = plan_costs(problem, nbh, swarm.global_best[:, None])[:, 0]
     inertia = config.w_max - (config.w_max - config.w_min) * swarm.generation / config.generations
     lower, upper = box(problem)
-    pso_move(
-        swarm.position,
-        swarm.velocity,
-        cost,
-        ok,
-        swarm.best_position,
-        swarm.best_cost,
-        swarm.best_ok,
-        swarm.global_best,
-        swarm.global_cost,
-        swarm.global_ok,
+    generation_batch(
+        problem.state,
+        problem.nbr_state,
+        problem.nbr_weight,
+        problem.nbr_offset,
+        problem.ref_xy,
+        problem.ref_theta,
+        problem.mu,
+        problem.own_offset,
+        problem.gain,
+        problem.q,
+        problem.r,
+        problem.dt_s,
+        problem.omega_max_radps,
+        np.ascontiguousarray(nbr_plans, dtype=float),
         random_pair,
         inertia,
+        config.repair,
+        float(config.at_target_m),
+        config.reevaluate_bests and swarm.generation > 0,
         config.c1,
         config.c2,
         lower,
         upper,
         config.velocity_clamp * (upper - lower),
+        swarm.position,
+        swarm.velocity,
+        swarm.rollout,
+        swarm.best_position,
+        swarm.best_rollout,
+        swarm.best_cost,
+        swarm.best_ok,
+        swarm.global_best,
+        swarm.global_rollout,
+        swarm.global_cost,
+        swarm.global_ok,
     )
     swarm.generation += 1
 

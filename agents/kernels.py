@@ -301,12 +301,15 @@ def repair_and_cost_batch(
 def pso_move(
     position,
     velocity,
+    rollout,
     cost,
     ok,
     best_position,
+    best_rollout,
     best_cost,
     best_ok,
     global_best,
+    global_rollout,
     global_cost,
     global_ok,
     random_pair,
@@ -320,10 +323,11 @@ def pso_move(
     """Algorithm 1's best updates, then (9): personal bests, the global best, velocity, position.
 
     position, velocity, best_position: (B, P, N, 2), updated in place (position holds the
-    evaluated particles on entry); cost, ok: (B, P) of position; best_cost, best_ok: (B, P);
-    global_best (B, N, 2), global_cost, global_ok (B,): in place; random_pair (B, 2, P, N, 2) R1,
-    R2; lower, upper, reach: (2,) box and velocity clamp per input. The first particle with the
-    lowest personal best wins ties, as np.argmin would.
+    evaluated particles on entry, rollout (B, P, 5, N + 1) their rollouts); cost, ok: (B, P) of
+    position; best_cost, best_ok: (B, P); global_best (B, N, 2), global_cost, global_ok (B,): in
+    place; best_rollout, global_rollout: the bests' rollouts, kept with them; random_pair
+    (B, 2, P, N, 2) R1, R2; lower, upper, reach: (2,) box and velocity clamp per input. The first
+    particle with the lowest personal best wins ties, as np.argmin would.
     """
     batch, particles, steps = position.shape[0], position.shape[1], position.shape[2]
     for b in range(batch):
@@ -332,6 +336,7 @@ def pso_move(
                 best_cost[b, p] = cost[b, p]
                 best_ok[b, p] = ok[b, p]
                 best_position[b, p] = position[b, p]
+                best_rollout[b, p] = rollout[b, p]
         leader = 0
         for p in range(1, particles):
             if best_cost[b, p] < best_cost[b, leader]:
@@ -340,6 +345,7 @@ def pso_move(
             global_cost[b] = best_cost[b, leader]
             global_ok[b] = best_ok[b, leader]
             global_best[b] = best_position[b, leader]
+            global_rollout[b] = best_rollout[b, leader]
         for p in range(particles):
             for m in range(steps):
                 for d in range(2):
@@ -352,6 +358,16 @@ def pso_move(
                     v = min(max(v, -reach[d]), reach[d])
                     velocity[b, p, m, d] = v
                     position[b, p, m, d] = min(max(here + v, lower[d]), upper[d])
+
+
+@njit(cache=True)
+def rollout_batch(states, plans, dt, out):
+    """Rollouts of plans (B, P, N, 2) from states (B, 3) into out (B, P, 5, N + 1): x, y,
+    theta, cos theta, sin theta, as rollout_plan writes them."""
+    for b in range(plans.shape[0]):
+        for p in range(plans.shape[1]):
+            work = out[b, p]
+            rollout_plan(states[b], plans[b, p], dt, work[0], work[1], work[2], work[3], work[4])
 
 
 @njit(cache=True)
@@ -384,3 +400,110 @@ def neighbourhood_batch(
         for m in range(steps + 1):
             desired[b, m, 0] = desired[b, m, 0] / gain + own_offset[b, m, 0]
             desired[b, m, 1] = desired[b, m, 1] / gain + own_offset[b, m, 1]
+
+
+@njit(cache=True, nogil=True)
+def generation_batch(
+    states,
+    nbr_state,
+    nbr_weight,
+    nbr_offset,
+    ref_xy,
+    ref_theta,
+    mu,
+    own_offset,
+    gain,
+    q,
+    r,
+    dt,
+    omega_max,
+    nbr_plans,
+    random_pair,
+    inertia,
+    repair,
+    at_target_m,
+    reevaluate,
+    c1,
+    c2,
+    lower,
+    upper,
+    reach,
+    position,
+    velocity,
+    rollout,
+    best_position,
+    best_rollout,
+    best_cost,
+    best_ok,
+    global_best,
+    global_rollout,
+    global_cost,
+    global_ok,
+):
+    """One CCPSO generation of a batch in one call (agents.ccpso.run_generation), the numbers of
+    neighbourhood_batch, repair_and_cost_batch (or cost_batch), cost_batch of the bests and
+    pso_move called one by one, without a return to the interpreter between them.
+
+    gain (B,) N_j + mu_j; nbr_plans (B, K, N, 2); random_pair (B, 2, P, N, 2); repair: repair
+    before costing; reevaluate: re-cost the personal and global bests against this
+    generation's neighbours. The bests' rollouts are kept with them (a best's plan and start
+    do not change within a step), so re-costing a best is the cost sum alone. The swarm arrays
+    are updated in place.
+    """
+    batch, particles, steps = position.shape[0], position.shape[1], position.shape[2]
+    width = nbr_plans.shape[1]
+    desired = np.empty((batch, steps + 1, 2))
+    nbr_theta = np.empty((batch, width, steps + 1))
+    neighbourhood_batch(
+        nbr_state, nbr_plans, nbr_weight, nbr_offset, ref_xy, mu, own_offset, dt, desired, nbr_theta
+    )
+    terms = (desired, nbr_theta, nbr_weight, ref_theta, mu, gain, q, r, dt)
+    ok = np.zeros((batch, particles), dtype=np.bool_)
+    cost = np.empty((batch, particles))
+    for b in range(batch):
+        target = desired[b, steps]
+        for p in range(particles):
+            plan = position[b, p]
+            work = rollout[b, p]
+            x, y, theta, cos_theta, sin_theta = work[0], work[1], work[2], work[3], work[4]
+            rollout_plan(states[b], plan, dt, x, y, theta, cos_theta, sin_theta)
+            if repair:
+                good, touched = _repair_one(
+                    plan, target, dt, omega_max, at_target_m, x, y, cos_theta, sin_theta
+                )
+                ok[b, p] = good
+                if touched > 0:
+                    _rollout_tail(plan, dt, x, y, theta, cos_theta, sin_theta, steps - touched)
+            cost[b, p] = _cost_one(plan, x, y, theta, cos_theta, sin_theta, b, *terms)
+        if reevaluate:
+            for p in range(particles):
+                work = best_rollout[b, p]
+                best_cost[b, p] = _cost_one(
+                    best_position[b, p], work[0], work[1], work[2], work[3], work[4], b, *terms
+                )
+            work = global_rollout[b]
+            global_cost[b] = _cost_one(
+                global_best[b], work[0], work[1], work[2], work[3], work[4], b, *terms
+            )
+    pso_move(
+        position,
+        velocity,
+        rollout,
+        cost,
+        ok,
+        best_position,
+        best_rollout,
+        best_cost,
+        best_ok,
+        global_best,
+        global_rollout,
+        global_cost,
+        global_ok,
+        random_pair,
+        inertia,
+        c1,
+        c2,
+        lower,
+        upper,
+        reach,
+    )

@@ -8,6 +8,7 @@ in a fixed order, so a robot's numbers do not depend on the batch it is solved i
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -43,6 +44,21 @@ class StepProblem:
     @property
     def horizon_steps(self) -> int:
         return self.reference.shape[1] - 1
+
+    @cached_property
+    def ref_xy(self) -> np.ndarray:
+        """(B, N + 1, 2) the reference's positions, contiguous (computed once per step)."""
+        return np.ascontiguousarray(self.reference[..., :2])
+
+    @cached_property
+    def ref_theta(self) -> np.ndarray:
+        """(B, N + 1) the reference's headings, contiguous."""
+        return np.ascontiguousarray(self.reference[..., 2])
+
+    @cached_property
+    def gain(self) -> np.ndarray:
+        """(B,) N_j + mu_j, the weight of X_jd in (14)."""
+        return self.nbr_weight.sum(axis=1) + self.mu
 
 
 def step_problem(
@@ -102,15 +118,14 @@ def neighbourhood(problem: StepProblem, nbr_plans: np.ndarray) -> Neighbourhood:
         np.ascontiguousarray(nbr_plans, dtype=float),
         problem.nbr_weight,
         problem.nbr_offset,
-        np.ascontiguousarray(problem.reference[..., :2]),
+        problem.ref_xy,
         problem.mu,
         problem.own_offset,
         problem.dt_s,
         desired,
         nbr_theta,
     )
-    gain = problem.nbr_weight.sum(axis=1) + problem.mu
-    return Neighbourhood(desired=desired, nbr_theta=nbr_theta, gain=gain)
+    return Neighbourhood(desired=desired, nbr_theta=nbr_theta, gain=problem.gain)
 
 
 def neighbourhood_numpy(problem: StepProblem, nbr_plans: np.ndarray) -> Neighbourhood:
@@ -124,8 +139,7 @@ def neighbourhood_numpy(problem: StepProblem, nbr_plans: np.ndarray) -> Neighbou
         problem.mu,
         problem.own_offset,
     )
-    gain = problem.nbr_weight.sum(axis=1) + problem.mu
-    return Neighbourhood(desired=desired, nbr_theta=theta, gain=gain)
+    return Neighbourhood(desired=desired, nbr_theta=theta, gain=problem.gain)
 
 
 def horizon_sum(values: np.ndarray) -> np.ndarray:
@@ -139,7 +153,7 @@ def _cost_terms(problem: StepProblem, nbh: Neighbourhood) -> tuple:
         nbh.desired,
         nbh.nbr_theta,
         problem.nbr_weight,
-        np.ascontiguousarray(problem.reference[..., 2]),
+        problem.ref_theta,
         problem.mu,
         nbh.gain,
         problem.q,

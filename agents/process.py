@@ -272,7 +272,6 @@ class Mailbox:
                 log.info("%s left the run during step %d", left, self.step)
             return
         what, sender = tag
-        key = self.keys.state(sender) if what == "state" else self.keys.best(sender)
         try:
             if what == "state":
                 msg = decode_state(
@@ -313,6 +312,7 @@ class Mailbox:
         except WireError as exc:
             if isinstance(exc, StaleStepError):
                 self.ignored_stale += 1  # sent before its sender knew the step was over
+            key = self.keys.state(sender) if what == "state" else self.keys.best(sender)
             self.drops.drop(key, exc)
 
 

@@ -2,15 +2,17 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from agents.ccpso import init_swarm
+from agents.ccpso import box, init_swarm, run_generation
 from agents.controller import robot_rng
 from agents.inprocess import run_inprocess
+from agents.kernels import pso_move
 from agents.problem import (
     neighbourhood,
     neighbourhood_numpy,
@@ -118,3 +120,59 @@ def test_fused_repair_and_cost_equals_repair_then_cost_bit_for_bit() -> None:
     np.testing.assert_array_equal(fused_plans, separate.plans)
     np.testing.assert_array_equal(ok, separate.ok)
     np.testing.assert_array_equal(cost, plan_costs(problem, nbh, separate.plans))
+
+
+@pytest.mark.parametrize("repair", [True, False])
+def test_one_call_generation_equals_the_kernels_one_by_one(repair: bool) -> None:
+    """run_generation (one compiled call, the bests' rollouts kept) gives the bits of
+    neighbourhood, repair_and_cost (or plan_costs), re-costing the bests from scratch and the
+    PSO move, called one after the other."""
+    scenario = default_scenario()
+    config = dataclasses.replace(scenario.ccpso, repair=repair)
+    rng = np.random.default_rng(3)
+    states = np.array(scenario.initial) + rng.normal(scale=0.3, size=(5, 3))
+    problem = step_problem(scenario, 240, states, tuple(range(5)))
+    uniform = np.stack([robot_rng(2, j).random((50, 10, 2)) for j in range(5)])
+    fused = init_swarm(problem, uniform, None)
+    steps = init_swarm(problem, uniform, None)
+    lower, upper = box(problem)
+    for generation in range(4):
+        nbr_plans = rng.random((5, 2, 10, 2)) * (upper - lower) + lower
+        pair = rng.random((5, 2, 50, 10, 2))
+        run_generation(problem, fused, nbr_plans, config, pair)
+
+        nbh = neighbourhood(problem, nbr_plans)
+        if repair:
+            ok, cost = repair_and_cost(problem, nbh, steps.position, config.at_target_m)
+        else:
+            ok, cost = np.zeros((5, 50), dtype=bool), plan_costs(problem, nbh, steps.position)
+        if generation > 0:
+            steps.best_cost[:] = plan_costs(problem, nbh, steps.best_position)
+            steps.global_cost[:] = plan_costs(problem, nbh, steps.global_best[:, None])[:, 0]
+        inertia = config.w_max - (config.w_max - config.w_min) * generation / config.generations
+        pso_move(
+            steps.position,
+            steps.velocity,
+            steps.rollout,  # placeholders: this path re-rolls every plan
+            cost,
+            ok,
+            steps.best_position,
+            steps.best_rollout,
+            steps.best_cost,
+            steps.best_ok,
+            steps.global_best,
+            steps.global_rollout,
+            steps.global_cost,
+            steps.global_ok,
+            pair,
+            inertia,
+            config.c1,
+            config.c2,
+            lower,
+            upper,
+            config.velocity_clamp * (upper - lower),
+        )
+        for name in ("position", "velocity", "best_position", "best_cost", "best_ok"):
+            np.testing.assert_array_equal(getattr(fused, name), getattr(steps, name), err_msg=name)
+        for name in ("global_best", "global_cost", "global_ok"):
+            np.testing.assert_array_equal(getattr(fused, name), getattr(steps, name), err_msg=name)

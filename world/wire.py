@@ -19,6 +19,7 @@ import logging
 import math
 import re
 import secrets
+import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -498,13 +499,15 @@ def decode_scenario(payload: Payload, *, run_id: str) -> Scenario:
 
 
 _DTYPES = {"<f8": np.dtype("<f8"), "<i8": np.dtype("<i8"), "|b1": np.dtype("|b1")}
+_F8 = np.dtype(float)  # the native float64, which is what the optimiser's arrays hold
 _ARRAY_KEYS = {"dtype", "shape", "data"}
 
 
 def pack_array(values: np.ndarray) -> dict[str, Any]:
     """{dtype, shape, data} of a float64, int64 or bool array, little-endian, C order."""
     array = np.asarray(values)
-    array = np.ascontiguousarray(array, dtype=array.dtype.newbyteorder("<"))
+    if not (array.dtype is _F8 and array.flags.c_contiguous):  # a plan or state needs no copy
+        array = np.ascontiguousarray(array, dtype=array.dtype.newbyteorder("<"))
     if array.dtype.str not in _DTYPES:
         raise TypeError(f"no wire encoding for dtype {array.dtype}")  # a bug, not user input
     return {"dtype": array.dtype.str, "shape": list(array.shape), "data": array.tobytes()}
@@ -518,7 +521,7 @@ def unpack_array(
     max_length: int = 0,
 ) -> np.ndarray:
     """The array in `value`, which must have exactly this dtype and shape (None: any length up
-    to max_length). Returns a writable copy that owns its memory."""
+    to max_length). Returns a writable copy in a buffer of its own."""
     if type(value) is not dict or value.keys() != _ARRAY_KEYS:
         raise WireError(f"{name}: must be an array map {{dtype, shape, data}}")
     if value["dtype"] != dtype:
@@ -539,15 +542,21 @@ def unpack_array(
         raise WireError(f"{name}: {len(data)} bytes do not fill shape {got}")
     if dtype == "|b1" and data.strip(b"\x00\x01"):
         raise WireError(f"{name}: booleans must be bytes 0 or 1")
-    return np.frombuffer(data, dtype=dt).reshape(got).copy()
+    return np.frombuffer(bytearray(data), dtype=dt).reshape(got)  # writable, its own buffer
 
 
 # ---------------------------------------------------------------------------------------------
 # Decoding helpers
 
 
+_PACKERS = threading.local()  # a msgpack.Packer per thread (one Packer is not thread-safe)
+
+
 def _pack(fields: dict[str, Any]) -> bytes:
-    return msgpack.packb({"v": SCHEMA_VERSION, **fields}, use_bin_type=True)
+    packer = getattr(_PACKERS, "packer", None)
+    if packer is None:
+        packer = _PACKERS.packer = msgpack.Packer(use_bin_type=True)
+    return packer.pack({"v": SCHEMA_VERSION, **fields})
 
 
 def _refuse_ext(code: int, data: bytes) -> Any:
@@ -582,7 +591,7 @@ def _open(
     if msg.get("kind") != kind:
         raise WireError(f"kind {msg.get('kind')!r} on a {kind} key")
     expected = {"v", "kind", *fields, *(name for name in optional if name in msg)}
-    if set(msg) != expected:
+    if msg.keys() != expected:
         missing, extra = sorted(expected - set(msg)), sorted(set(msg) - expected)
         raise WireError(f"{kind}: missing fields {missing}, unknown fields {extra}")
     return msg
@@ -645,7 +654,11 @@ def _finite(values: np.ndarray, name: str) -> None:
 def _check_plan(plan: np.ndarray, limits: Limits, name: str) -> None:
     """[v, omega] entries (..., 2) inside [0, V_max] x [-Omega_max, Omega_max]."""
     lower, upper = limits.plan_bounds
-    if ((plan >= lower) & (plan <= upper)).all():  # NaN fails both comparisons
+    if plan.size == 0:
+        return
+    pairs = plan.reshape(-1, 2)
+    low, high = pairs.min(axis=0), pairs.max(axis=0)  # NaN propagates, and fails below
+    if lower[0] <= low[0] and high[0] <= upper[0] and lower[1] <= low[1] and high[1] <= upper[1]:
         return
     _finite(plan, name)
     if ((plan[..., 0] < lower[0]) | (plan[..., 0] > upper[0])).any():
