@@ -14,6 +14,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import logging
+import os
 import threading
 import time
 from collections.abc import Callable
@@ -66,6 +67,11 @@ DEFAULT_ROUND_BUDGET_S = 0.01
 GENERATION_SAFETY = 1.5
 FINISH_WINDOW = 5  # steps over which the time to finish a step is remembered
 REJOIN_WAIT_S = 1.0
+# Agents run below the world and the router (nice 0), which keep the clock and carry the
+# messages: with 50 agents on 2 cores at nice 0, 52 % of deadlines were met, the world's
+# ticks up to 14.5 ms late; at +5, 99.9 %, 1.3 ms (`python -m scripts.bench_realtime
+# --search-max 0 --counts 50`).
+AGENT_NICENESS = 5
 FAULT_STREAM = 0xFA17  # spawn key of the fault-injection stream, beside the robot's own
 
 
@@ -342,6 +348,10 @@ def run_agent(
     options: AgentOptions | None = None,
 ) -> int:
     """Run robot `robot` of the run until its end or a signal; the exit code."""
+    try:
+        os.nice(AGENT_NICENESS)  # before Zenoh's threads start: they inherit it
+    except OSError as exc:
+        log.warning("cannot lower this agent's priority: %s", exc)
     try:
         session = open_session(config, one_zenoh_thread=True)
     except zenoh.ZError as exc:
