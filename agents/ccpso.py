@@ -70,10 +70,8 @@ class StepResult:
 
 
 def box(problem: StepProblem) -> tuple[np.ndarray, np.ndarray]:
-    """Lower and upper bounds of a particle's entries, each (2,) [v, omega]."""
-    lower = np.array([0.0, -problem.omega_max_radps])
-    upper = np.array([problem.v_max_mps, problem.omega_max_radps])
-    return lower, upper
+    """Lower and upper bounds of a particle's entries, each (2,) [v, omega] (read-only)."""
+    return problem.bounds
 
 
 def shifted_plan(plan: np.ndarray) -> np.ndarray:

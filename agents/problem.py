@@ -56,6 +56,14 @@ class StepProblem:
         return np.ascontiguousarray(self.reference[..., 2])
 
     @cached_property
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Lower and upper bounds (2,) of a plan's [v, omega] entries (read-only)."""
+        lower = np.array([0.0, -self.omega_max_radps])
+        upper = np.array([self.v_max_mps, self.omega_max_radps])
+        lower.flags.writeable = upper.flags.writeable = False
+        return lower, upper
+
+    @cached_property
     def gain(self) -> np.ndarray:
         """(B,) N_j + mu_j, the weight of X_jd in (14)."""
         return self.nbr_weight.sum(axis=1) + self.mu

@@ -651,13 +651,16 @@ def _finite(values: np.ndarray, name: str) -> None:
         raise WireError(f"{name}: must be finite")
 
 
+_MIN, _MAX = np.minimum.reduce, np.maximum.reduce  # without ndarray.min's Python wrapper
+
+
 def _check_plan(plan: np.ndarray, limits: Limits, name: str) -> None:
     """[v, omega] entries (..., 2) inside [0, V_max] x [-Omega_max, Omega_max]."""
     lower, upper = limits.plan_bounds
     if plan.size == 0:
         return
     pairs = plan.reshape(-1, 2)
-    low, high = pairs.min(axis=0), pairs.max(axis=0)  # NaN propagates, and fails below
+    low, high = _MIN(pairs, axis=0), _MAX(pairs, axis=0)  # NaN propagates, and fails below
     if lower[0] <= low[0] and high[0] <= upper[0] and lower[1] <= low[1] and high[1] <= upper[1]:
         return
     _finite(plan, name)
