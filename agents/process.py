@@ -70,7 +70,9 @@ REJOIN_WAIT_S = 1.0
 # Agents run below the world and the router (nice 0), which keep the clock and carry the
 # messages: with 50 agents on 2 cores at nice 0, 52 % of deadlines were met, the world's
 # ticks up to 14.5 ms late; at +5, 99.9 %, 1.3 ms (`python -m scripts.bench_realtime
-# --search-max 0 --counts 50`).
+# --search-max 0 --counts 50`). And as SCHED_BATCH (Linux): a woken agent does not preempt
+# the one computing, so each finishes its generation on a warm cache (10 agents: 82.4-88.2
+# generations against 75.7-82.9, three interleaved runs of `--counts 10`).
 AGENT_NICENESS = 5
 FAULT_STREAM = 0xFA17  # spawn key of the fault-injection stream, beside the robot's own
 
@@ -348,10 +350,7 @@ def run_agent(
     options: AgentOptions | None = None,
 ) -> int:
     """Run robot `robot` of the run until its end or a signal; the exit code."""
-    try:
-        os.nice(AGENT_NICENESS)  # before Zenoh's threads start: they inherit it
-    except OSError as exc:
-        log.warning("cannot lower this agent's priority: %s", exc)
+    lower_priority()  # before Zenoh's threads start: they inherit it
     try:
         session = open_session(config, one_zenoh_thread=True)
     except zenoh.ZError as exc:
@@ -370,6 +369,17 @@ def run_agent(
         log.error("%s", exc)
         return EXIT_BAD_INPUT
     return EXIT_OK
+
+
+def lower_priority() -> None:
+    """This process below the world and the router: AGENT_NICENESS, and SCHED_BATCH where
+    the system has it (neither needs a privilege)."""
+    try:
+        os.nice(AGENT_NICENESS)
+        if hasattr(os, "SCHED_BATCH"):
+            os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
+    except OSError as exc:
+        log.warning("cannot lower this agent's priority: %s", exc)
 
 
 class FaultyPublisher:
