@@ -16,6 +16,7 @@ from agents.controller import robot_rng, solve_step
 from agents.inprocess import run_inprocess
 from agents.problem import step_problem
 from world.scenario import Scenario, default_scenario, with_overrides
+from world.wire import Limits, decode_best, encode_best
 
 
 def generation_us_single_robot(scenario: Scenario, steps: int = 20) -> float:
@@ -44,6 +45,24 @@ def generation_us_single_robot(scenario: Scenario, steps: int = 20) -> float:
         total_s += time.perf_counter() - start
         generations += int(result.generations[0])
     return total_s / generations * 1e6
+
+
+def best_message_us(scenario: Scenario, repeats: int = 20000) -> dict[str, float]:
+    """Mean wall time to encode and to decode (with all its checks) one best message, the
+    interpreter's share of every round of an agent, microseconds."""
+    limits = Limits.of(scenario)
+    plan = np.full((scenario.mpc.horizon_steps, 2), [0.1, 0.2])
+    payload = encode_best(3, 7, 1, plan)
+    numbers = range(0, scenario.ccpso.generations + 1)
+    start = time.perf_counter()
+    for _ in range(repeats):
+        encode_best(3, 7, 1, plan)
+    encode_s = time.perf_counter() - start
+    start = time.perf_counter()
+    for _ in range(repeats):
+        decode_best(payload, robot=1, limits=limits, step=3, numbers=numbers, ahead=1)
+    decode_s = time.perf_counter() - start
+    return {"encode_us": encode_s / repeats * 1e6, "decode_us": decode_s / repeats * 1e6}
 
 
 def inprocess_run(scenario: Scenario) -> dict[str, float]:
@@ -82,12 +101,17 @@ def main(argv: list[str] | None = None) -> int:
         scenario = with_overrides(scenario, duration_s=20.0)
     run_inprocess(with_overrides(scenario, duration_s=scenario.run.dt_s))  # compile, load caches
     results = {"generation_us_one_robot": generation_us_single_robot(scenario)}
+    results.update({f"best_message_{k}": v for k, v in best_message_us(scenario).items()})
     results.update({f"inprocess_{k}": v for k, v in inprocess_run(scenario).items()})
     if args.json:
         print(json.dumps(results, indent=2))
     else:
         us = results["generation_us_one_robot"]
         print(f"one robot, 50 particles, N = 10, repair on: {us:.0f} us / generation")
+        print(
+            f"best message: {results['best_message_encode_us']:.1f} us to encode, "
+            f"{results['best_message_decode_us']:.1f} us to decode and check"
+        )
         print(
             f"in-process, {results['inprocess_simulated_s']:.0f} s scenario, 5 robots: "
             f"{results['inprocess_wall_s']:.1f} s wall "
