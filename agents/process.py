@@ -279,6 +279,9 @@ class Mailbox:
             if left is not None and left != "world":
                 log.info("%s left the run during step %d", left, self.step)
             return
+        received_s = None
+        if kind == "timed":
+            value, received_s = value
         what, sender = tag
         try:
             if what == "state":
@@ -290,8 +293,8 @@ class Mailbox:
                     raise WireError(f"a second state for step {msg.k}")
                 got[sender] = msg
                 self.known_states[sender] = msg.state
-                if sender == self.robot:
-                    self.arrival[msg.k] = time.perf_counter()
+                if sender == self.robot:  # the deadline counts from when the state came
+                    self.arrival[msg.k] = time.perf_counter() if received_s is None else received_s
             else:
                 window = self.open_window
                 numbers = (
@@ -463,7 +466,11 @@ def _run(
     neighbors = scenario.neighbors[robot]
     known = (robot, *neighbors)
     subscribers = [
-        session.declare_subscriber(keys.state(j), inbox.on_sample(("state", j))) for j in known
+        session.declare_subscriber(
+            keys.state(j),
+            (inbox.on_timed_sample if j == robot else inbox.on_sample)(("state", j)),
+        )
+        for j in known
     ] + [session.declare_subscriber(keys.best(i), inbox.on_sample(("best", i))) for i in neighbors]
     block = zenoh.CongestionControl.BLOCK
     best_pub = FaultyPublisher(

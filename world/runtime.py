@@ -252,7 +252,8 @@ def closing(session: zenoh.Session, log: logging.Logger) -> Iterator[zenoh.Sessi
 # ---------------------------------------------------------------------------------------------
 # Receiving
 
-# ("data", tag, payload) from a subscriber, ("presence", key, present) from liveliness.
+# ("data", tag, payload) from a subscriber, ("timed", tag, (payload, perf_counter at receipt))
+# from a timed one, ("presence", key, present) from liveliness.
 Event = tuple[str, Any, Any]
 
 
@@ -271,6 +272,15 @@ class Inbox:
 
         def enqueue(sample: zenoh.Sample) -> None:
             put(("data", tag, sample.payload))
+
+        return enqueue
+
+    def on_timed_sample(self, tag: Any) -> Callable[[zenoh.Sample], None]:
+        """on_sample, with the time the sample came (a busy main loop may see it later)."""
+        put, now = self._queue.put, time.perf_counter
+
+        def enqueue(sample: zenoh.Sample) -> None:
+            put(("timed", tag, (sample.payload, now())))
 
         return enqueue
 
