@@ -7,14 +7,17 @@ restarted or resumed one rejoins), with margins for a loaded 2-core machine.
 
 from __future__ import annotations
 
+import logging
 import os
 import signal
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
+from agents.process import AgentOptions, Mailbox
 from scripts.cli import find_child
 from tests.test_distributed import (
     Stderr,
@@ -27,6 +30,9 @@ from tests.test_viz import read_rrd, verify
 from viz import recording as rec
 from world.convergence import THRESHOLD
 from world.record import RunRecord
+from world.runtime import Inbox, Presence, StopFlag
+from world.scenario import default_scenario
+from world.wire import DropCounter, KeySpace, encode_state, new_run_id
 
 SMALL_RT = """
 [run]
@@ -204,3 +210,31 @@ def test_a_signal_ends_a_realtime_run_within_5_s_with_a_complete_record_and_a_va
         logged = read_rrd(rrd).get(f"/{rec.ERROR_FORMATION}")
         # Every step the world applied is in the recording (it is published as it is applied).
         assert logged is not None and logged.steps == list(range(steps)), steps
+
+
+def test_a_deadline_counts_from_the_receipt_of_the_state() -> None:
+    """A main loop that gets to its state late (still finishing a generation) must not move
+    its deadline past the world's tick: the deadline counts from the Zenoh callback's stamp."""
+    scenario = default_scenario()
+    keys = KeySpace(new_run_id())
+    inbox, stop = Inbox(), StopFlag()
+    options = AgentOptions(mode="realtime")
+    mailbox = Mailbox(
+        robot=0,
+        scenario=scenario,
+        keys=keys,
+        inbox=inbox,
+        presence=Presence(keys),
+        drops=DropCounter(logging.getLogger("test")),
+        stop=stop,
+        options=options,
+    )
+    before = time.perf_counter()
+    sample = SimpleNamespace(payload=encode_state(0, 0, np.array(scenario.initial[0])))
+    inbox.on_timed_sample(("state", 0))(sample)
+    after = time.perf_counter()
+    time.sleep(0.05)  # the main loop is busy
+    mailbox.handle(inbox.get(stop))
+    mailbox.begin_step()
+    budget = scenario.run.dt_s - options.margin_s
+    assert before + budget <= mailbox.deadline <= after + budget
