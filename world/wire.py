@@ -499,14 +499,13 @@ def decode_scenario(payload: Payload, *, run_id: str) -> Scenario:
 
 
 _DTYPES = {"<f8": np.dtype("<f8"), "<i8": np.dtype("<i8"), "|b1": np.dtype("|b1")}
-_F8 = np.dtype(float)  # the native float64, which is what the optimiser's arrays hold
 _ARRAY_KEYS = {"dtype", "shape", "data"}
 
 
 def pack_array(values: np.ndarray) -> dict[str, Any]:
     """{dtype, shape, data} of a float64, int64 or bool array, little-endian, C order."""
     array = np.asarray(values)
-    if not (array.dtype is _F8 and array.flags.c_contiguous):  # a plan or state needs no copy
+    if not (array.dtype == _DTYPES["<f8"] and array.flags.c_contiguous):  # a plan: no copy
         array = np.ascontiguousarray(array, dtype=array.dtype.newbyteorder("<"))
     if array.dtype.str not in _DTYPES:
         raise TypeError(f"no wire encoding for dtype {array.dtype}")  # a bug, not user input
