@@ -39,6 +39,7 @@ from world.runtime import (
     StopFlag,
     StopRequestedError,
     closing,
+    freeze_heap,
     open_session,
 )
 from world.scenario import Scenario
@@ -489,6 +490,7 @@ def _run(
         missing = sorted(set(neighbors) - presence.alive)
         raise RunFailedError(f"neighbours {missing} not alive after {startup_timeout_s:g} s")
     warm_up(scenario, robot)
+    freeze_heap()
     ready = session.liveliness().declare_token(keys.ready_robot(robot))
     try:
         _steps(scenario, robot, mailbox, best_pub, report_pub)

@@ -7,6 +7,7 @@ restarted or resumed one rejoins), with margins for a loaded 2-core machine.
 
 from __future__ import annotations
 
+import gc
 import logging
 import os
 import signal
@@ -30,7 +31,7 @@ from tests.test_viz import read_rrd, verify
 from viz import recording as rec
 from world.convergence import THRESHOLD
 from world.record import RunRecord
-from world.runtime import Inbox, Presence, StopFlag
+from world.runtime import Inbox, Presence, StopFlag, freeze_heap
 from world.scenario import default_scenario
 from world.wire import DropCounter, KeySpace, encode_state, new_run_id
 
@@ -238,3 +239,15 @@ def test_a_deadline_counts_from_the_receipt_of_the_state() -> None:
     mailbox.begin_step()
     budget = scenario.run.dt_s - options.margin_s
     assert before + budget <= mailbox.deadline <= after + budget
+
+
+def test_freeze_heap_leaves_a_full_collection_nothing_of_start_up_to_walk() -> None:
+    """Start-up's objects (modules, compiled kernels, the session) are exempt from the
+    collector's full passes, which otherwise stalled every agent in the same step."""
+    long_lived = [[i] for i in range(1000)]
+    try:
+        freeze_heap()
+        assert gc.get_freeze_count() >= len(long_lived)
+        assert not gc.get_objects(generation=2)
+    finally:
+        gc.unfreeze()

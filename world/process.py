@@ -33,6 +33,7 @@ from world.runtime import (
     StopFlag,
     StopRequestedError,
     closing,
+    freeze_heap,
     open_session,
 )
 from world.scenario import Scenario
@@ -161,6 +162,7 @@ class World:
         token = session.liveliness().declare_token(keys.alive_world())
         try:
             self._wait_ready(startup_timeout_s)
+            freeze_heap()
             self.running = True
             dt_s = self.scenario.run.dt_s
             t0 = time.perf_counter()

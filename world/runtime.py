@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import gc
 import json
 import logging
 import os
@@ -251,6 +252,18 @@ def closing(session: zenoh.Session, log: logging.Logger) -> Iterator[zenoh.Sessi
 
 # ---------------------------------------------------------------------------------------------
 # Receiving
+
+
+def freeze_heap() -> None:
+    """Exempt everything alive now (modules, compiled kernels, the session) from the garbage
+    collector's full passes; call once, when start-up is done.
+
+    A full pass over an agent's heap (numba loaded) took 40-290 ms with 10 agents on two
+    cores, and agents that allocate alike run it at the same time: every robot then lost two
+    or three steps' generations (one step had none). Frozen, a full pass takes 0.1-0.2 ms."""
+    gc.collect()
+    gc.freeze()
+
 
 # ("data", tag, payload) from a subscriber, ("timed", tag, (payload, perf_counter at receipt))
 # from a timed one, ("presence", key, present) from liveliness.
