@@ -20,6 +20,8 @@ from world.wire import (
     Limits,
     StepReport,
     WireError,
+    _canonical_best,
+    _checked_best,
     check_run_id,
     decode_best,
     decode_report,
@@ -276,6 +278,76 @@ def test_bad_bests_are_refused(case: str, payload: bytes, reason: str) -> None:
 
 def test_a_good_best_passes_the_same_checks() -> None:
     decode_best(raw(**best_fields()), robot=1, limits=LIMITS, step=2, numbers=range(1, 3))
+
+
+def _array(dtype: object = "<f8", shape: object = (N, 2), data: object = None) -> dict:
+    return {"dtype": dtype, "shape": shape, "data": plan().tobytes() if data is None else data}
+
+
+def _with(values: np.ndarray, row: int, column: int, value: float) -> np.ndarray:
+    values[row, column] = value
+    return values
+
+
+# Payloads the full checks refuse that a hurried decoder could let through: a bool or a float
+# where an int goes, a value just outside the box's tolerance, inf, odd map sizes.
+LOOKALIKE_BESTS: list[tuple[str, bytes]] = [
+    ("version as bool", raw(**best_fields(v=True))),
+    ("step as float", raw(**best_fields(k=2.0))),
+    ("step as bool", raw(**best_fields(k=True))),
+    ("number as bool", raw(**best_fields(l=True))),
+    ("sender as bool", raw(**best_fields(sender=True))),
+    ("sender as float", raw(**best_fields(sender=1.0))),
+    ("shape of floats", raw(**best_fields(plan=_array(shape=[float(N), 2.0])))),
+    ("length as float", raw(**best_fields(plan=_array(shape=[float(N), 2])))),
+    ("one NaN speed", raw(**best_fields(plan=pack_array(_with(plan(), 3, 0, np.nan))))),
+    ("one NaN turn", raw(**best_fields(plan=pack_array(_with(plan(), N - 1, 1, np.nan))))),
+    ("shape as a map", raw(**best_fields(plan=_array(shape={"0": N})))),
+    ("big-endian", raw(**best_fields(plan=_array(dtype=">f8")))),
+    ("short data", raw(**best_fields(plan=_array(data=bytes(16 * N - 8))))),
+    ("data as a string", raw(**best_fields(plan=_array(data="x" * 16 * N)))),
+    ("array with an extra key", raw(**best_fields(plan={**_array(), "x": 1}))),
+    ("extra field", raw(**best_fields(extra=1))),
+    ("missing field", raw(**{k: v for k, v in best_fields().items() if k != "l"})),
+    ("field renamed", raw(**{("n" if k == "l" else k): v for k, v in best_fields().items()})),
+    ("inf", raw(**best_fields(plan=pack_array(plan() * [np.inf, 1])))),
+    ("-inf turn", raw(**best_fields(plan=pack_array(plan() * [1, -np.inf])))),
+    ("a speed past the tolerance", raw(**best_fields(plan=pack_array(plan() * 0 - 2e-9)))),
+    ("not msgpack", b"\xc1" * 40),
+    ("ext type", msgpack.packb({"v": msgpack.ExtType(5, b"x")})),
+    *((f"bad: {case}", payload) for case, payload, _ in BAD_BESTS),
+]
+
+
+@pytest.mark.parametrize(("case", "payload"), LOOKALIKE_BESTS, ids=[c[0] for c in LOOKALIKE_BESTS])
+def test_the_short_path_of_a_best_declines_what_the_full_checks_refuse(
+    case: str, payload: bytes
+) -> None:
+    args = (payload, 1, LIMITS, 2, range(1, 3), 0)
+    with pytest.raises(WireError):
+        _checked_best(*args)
+    assert _canonical_best(*args) is None
+    with pytest.raises(WireError):
+        decode_best(payload, robot=1, limits=LIMITS, step=2, numbers=range(1, 3))
+
+
+def test_the_short_path_of_a_best_gives_what_the_full_checks_give() -> None:
+    lower, upper = LIMITS.plan_bounds
+    edges = [
+        np.tile(lower, (N, 1)),  # every entry on the tolerance's edge of the box
+        np.tile(upper, (N, 1)),
+        np.zeros((N, 2)),
+        *(plan(seed) for seed in range(20)),
+    ]
+    for sent in edges:
+        for k, number, ahead in ((2, 1, 0), (3, 2, 1)):
+            payload = encode_best(k, number, 1, sent)
+            args = (payload, 1, LIMITS, 2, range(1, 3), ahead)
+            short, full = _canonical_best(*args), _checked_best(*args)
+            assert short is not None
+            assert (short.k, short.number, short.robot) == (full.k, full.number, full.robot)
+            assert np.array_equal(short.plan, full.plan) and np.array_equal(short.plan, sent)
+            assert short.plan.flags.writeable and short.plan.dtype == full.plan.dtype
 
 
 BAD_REPORTS: list[tuple[str, StepReport, str]] = [

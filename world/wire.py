@@ -19,6 +19,7 @@ import logging
 import math
 import re
 import secrets
+import struct
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -213,6 +214,16 @@ class Limits:
         upper = np.array([self.v_max_mps + tol, self.omega_max_radps + tol])
         return lower, upper
 
+    @functools.cached_property
+    def plan_layout(
+        self,
+    ) -> tuple[struct.Struct, tuple[float, float], tuple[float, float]]:
+        """A plan's bytes as 2N little-endian floats, and the [lo, hi] of its speeds and turn
+        rates (plan_bounds as Python floats): what the short path of decode_best checks."""
+        lower, upper = self.plan_bounds
+        layout = struct.Struct(f"<{2 * self.horizon_steps}d")
+        return layout, (float(lower[0]), float(upper[0])), (float(lower[1]), float(upper[1]))
+
 
 # ---------------------------------------------------------------------------------------------
 # Messages
@@ -316,7 +327,20 @@ def decode_best(
     payload: Payload, *, robot: int, limits: Limits, step: int, numbers: range, ahead: int = 0
 ) -> BestMessage:
     """A best on robot `robot`'s key, for `step` (or up to `ahead` steps later) and an exchange
-    number in `numbers`."""
+    number in `numbers`.
+
+    A best arrives every generation from every neighbour, so the well-formed ones take a short
+    path (`_canonical_best`, which touches little code: on a crowded machine an agent's cold
+    caches make every line of a round count); anything it does not recognise goes through the
+    full checks, which name what is wrong."""
+    best = _canonical_best(payload, robot, limits, step, numbers, ahead)
+    return best if best is not None else _checked_best(payload, robot, limits, step, numbers, ahead)
+
+
+def _checked_best(
+    payload: Payload, robot: int, limits: Limits, step: int, numbers: range, ahead: int
+) -> BestMessage:
+    """decode_best's full checks: the best, or a WireError that names what is wrong."""
     msg = _open(payload, "best", ("k", "l", "sender", "plan"), limits.max_bytes("best"))
     _sender(msg, robot)
     k = _step(msg, limits.steps - 1, step, ahead=ahead)
@@ -328,6 +352,73 @@ def decode_best(
         )
     plan = unpack_array(msg["plan"], "plan", "<f8", (limits.horizon_steps, 2))
     _check_plan(plan, limits, "plan")
+    return BestMessage(k, number, robot, plan)
+
+
+def _canonical_best(
+    payload: Payload, robot: int, limits: Limits, step: int, numbers: range, ahead: int
+) -> BestMessage | None:
+    """The best in `payload` if it is exactly what encode_best writes and passes every check of
+    decode_best; None for anything else (decode_best then finds the reason). Never accepts what
+    the full checks refuse: the same caps, types (an int, not a bool or float), key set, shape,
+    box and tolerance."""
+    data = payload if type(payload) is bytes else _to_bytes(payload)
+    if len(data) > limits.max_bytes("best"):
+        return None
+    try:
+        msg = msgpack.unpackb(data, raw=False, strict_map_key=True, ext_hook=_refuse_ext)
+    except Exception:  # malformed: the full checks say how
+        return None
+    if type(msg) is not dict or len(msg) != 6:
+        return None
+    version, k, number, sender, array = (
+        msg.get("v"),
+        msg.get("k"),
+        msg.get("l"),
+        msg.get("sender"),
+        msg.get("plan"),
+    )
+    if not (
+        type(version) is int
+        and version == SCHEMA_VERSION
+        and msg.get("kind") == "best"
+        and type(sender) is int
+        and sender == robot
+        and type(k) is int
+        and step <= k <= min(step + ahead, limits.steps - 1)
+        and type(number) is int
+        and 0 <= number <= limits.generations
+        and number in numbers
+        and type(array) is dict
+        and len(array) == 3
+        and array.get("dtype") == "<f8"
+    ):
+        return None
+    shape, raw = array.get("shape"), array.get("data")
+    layout, speed_box, turn_box = limits.plan_layout
+    if not (
+        type(shape) is list
+        and len(shape) == 2
+        and type(shape[0]) is int
+        and type(shape[1]) is int
+        and shape[0] == limits.horizon_steps
+        and shape[1] == 2
+        and type(raw) is bytes
+        and len(raw) == layout.size
+    ):
+        return None
+    values = layout.unpack(raw)
+    if not math.isfinite(sum(values)):  # a finite sum: no NaN or inf, so min and max are exact
+        return None
+    speeds, turns = values[0::2], values[1::2]
+    if not (
+        speed_box[0] <= min(speeds)
+        and max(speeds) <= speed_box[1]
+        and turn_box[0] <= min(turns)
+        and max(turns) <= turn_box[1]
+    ):
+        return None
+    plan = np.frombuffer(bytearray(raw), dtype=_DTYPES["<f8"]).reshape(shape)
     return BestMessage(k, number, robot, plan)
 
 
