@@ -133,13 +133,16 @@ class Mailbox:
         self.options = options or AgentOptions()
         self.nbr_index, self.nbr_weight = scenario.neighbor_table()
         self.dt_s = scenario.run.dt_s
+        self.any_number = range(0, self.limits.generations + 1)
         self.step = 0
         self.number = 0
         self.in_step = False  # between the step's states and its report
         self.state_msgs: dict[int, dict[int, StateMessage]] = {}
         self.arrival: dict[int, float] = {}  # step -> when this robot's own state came
+        self.newest_own_step = -1  # of this robot's states received: one later than step resyncs
         self.known_states: dict[int, np.ndarray] = {}
         self.roster: np.ndarray | None = None
+        self._participants: list[int] | None = None  # cached until the roster or presence changes
         self.bests: dict[tuple[int, int], np.ndarray] = {}
         self.newest: dict[int, tuple[int, int, np.ndarray]] = {}  # i -> (k, l, plan)
         self.next_bests: list[tuple[int, int, np.ndarray]] = []  # (l, i, plan) of step + 1
@@ -156,9 +159,7 @@ class Mailbox:
     def wait_for(self, done: Callable[[], bool], until: float | None = None) -> bool:
         """Handle events until done() (True) or `until` passes (False)."""
         while not done():
-            if self.in_step and any(
-                k > self.step for k, got in self.state_msgs.items() if self.robot in got
-            ):
+            if self.in_step and self.newest_own_step > self.step:
                 raise ResyncError
             if self.world_gone_at is not None:
                 gone_s = time.perf_counter() - self.world_gone_at
@@ -187,6 +188,7 @@ class Mailbox:
             self.bests = {}
         own = self.state_msgs[k][self.robot]
         self.roster = own.roster
+        self._participants = None
         self.deadline = None
         if self.options.mode == "realtime":
             dt_s = self.dt_s
@@ -214,11 +216,13 @@ class Mailbox:
 
     def participants(self) -> list[int]:
         """The neighbours whose bests this step's rounds wait for."""
-        return [
-            i
-            for i in self.neighbors
-            if (self.roster is None or self.roster[i]) and i in self.presence.alive
-        ]
+        if self._participants is None:
+            self._participants = [
+                i
+                for i in self.neighbors
+                if (self.roster is None or self.roster[i]) and i in self.presence.alive
+            ]
+        return self._participants
 
     def exchange(self, publish: Callable[[int, np.ndarray], None]) -> Exchange:
         """The controller's exchange for this robot alone (batch B = 1)."""
@@ -273,6 +277,7 @@ class Mailbox:
         kind, tag, value = event
         if kind == "presence":
             left = self.presence.update(tag, value)
+            self._participants = None
             if left == "world":
                 self.world_gone_at = time.perf_counter()
             elif self.presence.world:
@@ -296,13 +301,10 @@ class Mailbox:
                 self.known_states[sender] = msg.state
                 if sender == self.robot:  # the deadline counts from when the state came
                     self.arrival[msg.k] = time.perf_counter() if received_s is None else received_s
+                    self.newest_own_step = max(self.newest_own_step, msg.k)
             else:
                 window = self.open_window
-                numbers = (
-                    range(0, self.limits.generations + 1)
-                    if window
-                    else range(self.number, self.number + 2)
-                )
+                numbers = self.any_number if window else range(self.number, self.number + 2)
                 best = decode_best(
                     value,
                     robot=sender,
