@@ -76,8 +76,15 @@ def run(robots: int, duration_s: float, timeout_s: float, router: str | None) ->
         "error_start": round(float(record.error[0]), 3),
         "error_end": round(float(record.error[-1]), 3),
         "tick_late_max_ms": round(1000 * float(record.tick_late_s.max(initial=0.0)), 1),
+        "input_slack_min_ms": _min_ms(record.input_slack_s),
         "launcher_wall_s": round(wall_s, 1),
     }
+
+
+def _min_ms(values_s: np.ndarray) -> float | None:
+    """The smallest finite value in ms (None when there is none)."""
+    finite = values_s[np.isfinite(values_s)]
+    return round(1000 * float(finite.min()), 1) if finite.size else None
 
 
 def frozen_agent(lease_s: float, timeout_s: float) -> dict[str, Any]:

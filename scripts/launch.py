@@ -181,6 +181,15 @@ def summary(scenario: Scenario, record: RunRecord, wall_s: float) -> str:
     return "\n".join(lines)
 
 
+def _slack_line(slack_s: np.ndarray) -> str:
+    """How early the reports that came in time reached the world: what the margin left."""
+    slack_s = slack_s[np.isfinite(slack_s)]
+    if not slack_s.size:  # lockstep: no deadline
+        return "input slack   - (no deadline, or no report in time)"
+    low, median = 1000 * np.quantile(slack_s, [0.0, 0.5])
+    return f"input slack   min {low:.1f} ms, median {median:.1f} ms before the tick"
+
+
 def realtime_summary(record: RunRecord) -> str:
     """Deadlines and generations of a run (per robot-step), the fault counters."""
     gens = record.generations[~record.input_missing]
@@ -191,6 +200,7 @@ def realtime_summary(record: RunRecord) -> str:
         f"min {gens.min() if gens.size else 0} per robot-step",
         f"stale bests   {int(record.stale_bests.sum())}, world tick late max "
         f"{1000 * float(record.tick_late_s.max(initial=0.0)):.1f} ms",
+        _slack_line(record.input_slack_s),
         f"faults        {int(record.injected_drops.sum())} bests dropped, "
         f"{int(record.injected_delays.sum())} delayed; {int(record.dropped_messages)} "
         "bad or stale payloads ignored",

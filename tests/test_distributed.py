@@ -27,7 +27,7 @@ from world.scenario import Scenario, load_scenario, with_overrides
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
-WALL_TIME_FIELDS = {"compute_s"}
+WALL_TIME_FIELDS = {"compute_s", "input_slack_s"}
 
 SMALL = """
 [run]

@@ -98,6 +98,9 @@ def test_realtime_paper_scenario_meets_its_deadlines(tmp_path: Path) -> None:
     assert hit == 1.0, np.argwhere(~record.deadline_met)
     assert record.tick_late_s.max() < DT_S
     assert (gens >= 1).all() and record.repaired.mean() > 0.5
+    # Each report's arrival before the tick it was due at, as the world timed it.
+    slack = record.input_slack_s
+    assert ((slack > 0) & (slack < DT_S)).all(), np.argwhere(~((slack > 0) & (slack < DT_S)))
 
 
 def kill_at_5_s(tmp_path: Path, *extra: str, duration: float) -> tuple[RunRecord, str, int, int]:
@@ -118,6 +121,7 @@ def test_sigkill_at_5_s_the_run_goes_on_and_the_robot_halts(tmp_path: Path) -> N
     assert record.tick_late_s.max() < DT_S
     missing = np.flatnonzero(record.input_missing[:, 1])
     assert missing.size and missing[0] >= 24 and (record.input_missing[missing[0] :, 1]).all()
+    assert np.array_equal(np.isnan(record.input_slack_s), record.input_missing)
     # Its tail runs out: the robot stands still within a horizon of the kill.
     assert (record.inputs[missing[0] + 10 :, 1] == 0).all()
     others = [0, 2]

@@ -111,6 +111,8 @@ class World:
         self.agent_drops = np.zeros(robots, dtype=np.int64)
         self.injected = np.zeros((2, robots), dtype=np.int64)  # drops, delays
         self.tick_late_s = np.zeros(steps)
+        self.input_slack_s = np.full((steps, robots), np.nan)
+        self.received: dict[int, float] = {}  # robot -> when its report of this step came
         self.late_reports = 0
         # Each robot's last plan (N, 2) and the step it was made for: its tail when silent.
         self.last_plan = np.zeros((robots, scenario.mpc.horizon_steps, 2))
@@ -134,13 +136,15 @@ class World:
             injected_drops=self.injected[0].copy(),
             injected_delays=self.injected[1].copy(),
             tick_late_s=self.tick_late_s[:k].copy(),
+            input_slack_s=self.input_slack_s[:k].copy(),
         )
 
     def run(self, session: zenoh.Session, *, startup_timeout_s: float) -> None:
         keys, robots = self.keys, range(self.scenario.robot_count)
         # Declarations first, the token last: whoever sees the token can use all of them.
         subscribers = [
-            session.declare_subscriber(keys.report(j), self.inbox.on_sample(j)) for j in robots
+            session.declare_subscriber(keys.report(j), self.inbox.on_timed_sample(j))
+            for j in robots
         ]
         reply = encode_scenario(self.scenario, keys.run_id)
         queryable = session.declare_queryable(
@@ -177,7 +181,7 @@ class World:
                 for j in robots:
                     state_pubs[j].put(encode_state(k, j, self.states[k, j], self.roster))
                 self._collect(k, deadline)
-                self._apply(k)
+                self._apply(k, deadline)
                 telemetry.put(encode_telemetry(self.telemetry(k)))
             final = self.scenario.step_count
             for j in robots:
@@ -233,7 +237,7 @@ class World:
     def _collect(self, k: int, deadline: float | None) -> None:
         """Step k's reports: from every roster robot still alive (lockstep), or those in by
         the deadline (realtime)."""
-        self.reports = {}
+        self.reports, self.received = {}, {}
         while True:
             waiting = [
                 j
@@ -247,7 +251,7 @@ class World:
                 return
             self._handle(event, step=k)
 
-    def _apply(self, k: int) -> None:
+    def _apply(self, k: int, deadline: float | None = None) -> None:
         per_step = self.per_step
         for j in range(self.scenario.robot_count):
             report = self.reports.get(j)
@@ -261,6 +265,8 @@ class World:
                 continue
             self.inputs[k, j] = report.input
             self.plans[k, j] = report.plan
+            if deadline is not None:
+                self.input_slack_s[k, j] = deadline - self.received[j]
             store_report(per_step, report)
             self.agent_drops[j] = report.dropped_messages
             self.injected[:, j] = (report.injected_drops, report.injected_delays)
@@ -286,6 +292,7 @@ class World:
                 log.warning("%s left the run during step %d", left, self.done)
             return
         robot: int = tag
+        value, received_s = value
         source = self.keys.report(robot)
         try:
             report = decode_report(value, robot=robot, limits=self.limits, step=step)
@@ -297,6 +304,7 @@ class World:
             self.drops.drop(source, exc)
             return
         self.reports[robot] = report
+        self.received[robot] = received_s
 
 
 def run_world(

@@ -30,7 +30,10 @@ class RunRecord:
     dropped_messages: () bad payloads dropped; injected_drops, injected_delays: (M,) best
     messages each robot's fault injection dropped or delayed (scenario [faults]); tick_late_s:
     (K,) how late the world published step k's states against its wall-clock schedule
-    (realtime mode; 0 in lockstep); scenario: the resolved scenario as JSON.
+    (realtime mode; 0 in lockstep); input_slack_s: (K, M) how long before step k's deadline
+    (the next tick) robot j's report reached the world (realtime mode; NaN in lockstep and for
+    a report that did not come in time): what the agents' margin leaves; scenario: the
+    resolved scenario as JSON.
     """
 
     t: np.ndarray
@@ -55,6 +58,7 @@ class RunRecord:
     injected_drops: np.ndarray
     injected_delays: np.ndarray
     tick_late_s: np.ndarray
+    input_slack_s: np.ndarray
     scenario: str
 
     def save(self, path: str | Path) -> None:
@@ -80,6 +84,7 @@ class RunRecord:
         values.setdefault("injected_drops", np.zeros(robots, dtype=np.int64))
         values.setdefault("injected_delays", np.zeros(robots, dtype=np.int64))
         values.setdefault("tick_late_s", np.zeros(len(values["inputs"])))
+        values.setdefault("input_slack_s", np.full(values["inputs"].shape[:2], np.nan))
         values["scenario"] = str(values["scenario"])
         try:
             return cls(**values)
@@ -141,6 +146,7 @@ def build_record(
     injected_drops: np.ndarray | None = None,
     injected_delays: np.ndarray | None = None,
     tick_late_s: np.ndarray | None = None,
+    input_slack_s: np.ndarray | None = None,
 ) -> RunRecord:
     """Assemble a record; per_step holds the (K, M, ...) arrays named in RunRecord."""
     evaluation = evaluate_states(scenario, states)
@@ -161,6 +167,11 @@ def build_record(
         injected_drops=_or_zeros(injected_drops, robots, np.int64),
         injected_delays=_or_zeros(injected_delays, robots, np.int64),
         tick_late_s=_or_zeros(tick_late_s, steps, np.float64),
+        input_slack_s=(
+            np.full((steps, robots), np.nan)
+            if input_slack_s is None
+            else np.asarray(input_slack_s, dtype=np.float64)
+        ),
         scenario=scenario.to_json(),
         **per_step,
     )
