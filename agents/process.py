@@ -192,7 +192,8 @@ class Mailbox:
         self.deadline = None
         if self.options.mode == "realtime":
             dt_s = self.dt_s
-            self.deadline = self.arrival.get(k, time.perf_counter()) + dt_s - self.options.margin_s
+            tick = self.arrival.get(k, time.perf_counter()) - own.since_tick_s
+            self.deadline = tick + dt_s - self.options.margin_s
         return own
 
     def wait_states(self, robots: tuple[int, ...]) -> np.ndarray:

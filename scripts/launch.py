@@ -181,6 +181,11 @@ def summary(scenario: Scenario, record: RunRecord, wall_s: float) -> str:
     return "\n".join(lines)
 
 
+def _percent(fraction: float) -> str:
+    """A percentage that reads 100 % only when it is (99.98 % is not rounded up)."""
+    return "100 %" if fraction == 1.0 else f"{min(100 * fraction, 99.99):.2f} %"
+
+
 def _slack_line(slack_s: np.ndarray) -> str:
     """How early the reports that came in time reached the world: what the margin left."""
     slack_s = slack_s[np.isfinite(slack_s)]
@@ -194,7 +199,8 @@ def realtime_summary(record: RunRecord) -> str:
     """Deadlines and generations of a run (per robot-step), the fault counters."""
     gens = record.generations[~record.input_missing]
     lines = [
-        f"deadlines met {100 * record.deadline_met.mean():.1f} % of robot-steps, "
+        f"deadlines met {int(record.deadline_met.sum()):,} of {record.deadline_met.size:,} "
+        f"robot-steps ({_percent(record.deadline_met.mean())}), "
         f"inputs missing {int(record.input_missing.sum())}",
         f"generations   mean {gens.mean() if gens.size else 0:.1f}, "
         f"min {gens.min() if gens.size else 0} per robot-step",

@@ -245,6 +245,34 @@ def test_a_deadline_counts_from_the_receipt_of_the_state() -> None:
     assert before + budget <= mailbox.deadline <= after + budget
 
 
+def test_a_deadline_counts_from_the_tick_when_the_state_left_after_it() -> None:
+    """With many robots the world's states go out one by one; the last robot's deadline must
+    still be the world's (its tick + dt), not its own state's arrival + dt."""
+    scenario = default_scenario()
+    keys = KeySpace(new_run_id())
+    inbox, stop = Inbox(), StopFlag()
+    options = AgentOptions(mode="realtime")
+    mailbox = Mailbox(
+        robot=0,
+        scenario=scenario,
+        keys=keys,
+        inbox=inbox,
+        presence=Presence(keys),
+        drops=DropCounter(logging.getLogger("test")),
+        stop=stop,
+        options=options,
+    )
+    state = np.array(scenario.initial[0])
+    sample = SimpleNamespace(payload=encode_state(0, 0, state, since_tick_s=0.04))
+    before = time.perf_counter()
+    inbox.on_timed_sample(("state", 0))(sample)
+    after = time.perf_counter()
+    mailbox.handle(inbox.get(stop))
+    mailbox.begin_step()
+    budget = scenario.run.dt_s - options.margin_s - 0.04
+    assert before + budget <= mailbox.deadline <= after + budget
+
+
 def test_freeze_heap_leaves_a_full_collection_nothing_of_start_up_to_walk() -> None:
     """Start-up's objects (modules, compiled kernels, the session) are exempt from the
     collector's full passes, which otherwise stalled every agent in the same step."""

@@ -171,7 +171,7 @@ class World:
             dt_s = self.scenario.run.dt_s
             t0 = time.perf_counter()
             for k in range(self.scenario.step_count):
-                deadline = None
+                deadline = tick = None
                 if self.mode == "realtime":
                     tick = t0 + k * dt_s
                     self._idle_until(tick, step=k - 1)  # late reports of k - 1 are dropped
@@ -179,7 +179,11 @@ class World:
                     deadline = tick + dt_s
                 self.roster = np.array([j in self.presence.ready for j in robots])
                 for j in robots:
-                    state_pubs[j].put(encode_state(k, j, self.states[k, j], self.roster))
+                    since_tick_s = None if tick is None else time.perf_counter() - tick
+                    state = encode_state(
+                        k, j, self.states[k, j], self.roster, since_tick_s=since_tick_s
+                    )
+                    state_pubs[j].put(state)
                 self._collect(k, deadline)
                 self._apply(k, deadline)
                 telemetry.put(encode_telemetry(self.telemetry(k)))

@@ -40,6 +40,7 @@ WORLD = "world"  # the sender of states, telemetry and the scenario
 BOUND_TOLERANCE = 1e-9
 # |x|, |y| beyond this are not a robot on a floor: garbage.
 MAX_POSITION_M = 1e6
+MAX_SINCE_TICK_S = 60.0  # a state published later than this after its tick is not plausible
 # Longest cost history a report may carry (the SQP baseline need not run L generations).
 MAX_HISTORY = 4096
 MAX_SCENARIO_BYTES = 1 << 20
@@ -235,12 +236,16 @@ class StateMessage:
 
     roster: (M,) bool, the robots the world waits for in step k (None: all of them); a robot
     outside it computes nothing for the step, and its neighbours do not wait for its bests.
+    since_tick_s: in real time, how long after its tick the world published this state (the
+    states go out one by one: with 50 robots the last left 11-43 ms after the first); the
+    robot's deadline counts from the tick, not from when its own state happened to arrive.
     """
 
     k: int
     robot: int
     state: np.ndarray
     roster: np.ndarray | None = None
+    since_tick_s: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -280,7 +285,14 @@ class StepReport:
     injected_delays: int = 0
 
 
-def encode_state(k: int, robot: int, state: np.ndarray, roster: np.ndarray | None = None) -> bytes:
+def encode_state(
+    k: int,
+    robot: int,
+    state: np.ndarray,
+    roster: np.ndarray | None = None,
+    *,
+    since_tick_s: float | None = None,
+) -> bytes:
     msg: dict[str, Any] = {
         "kind": "state",
         "k": k,
@@ -290,6 +302,8 @@ def encode_state(k: int, robot: int, state: np.ndarray, roster: np.ndarray | Non
     }
     if roster is not None:
         msg["roster"] = pack_array(np.asarray(roster, dtype=bool))
+    if since_tick_s is not None:
+        msg["since_tick_s"] = float(since_tick_s)
     return _pack(msg)
 
 
@@ -303,7 +317,7 @@ def decode_state(
         "state",
         ("k", "sender", "robot", "state"),
         limits.max_bytes("state"),
-        optional=("roster",),
+        optional=("roster", "since_tick_s"),
     )
     _sender(msg, WORLD)
     if _int(msg, "robot", 0, limits.robots - 1) != robot:
@@ -316,7 +330,12 @@ def decode_state(
     _finite(state, "state")
     if np.abs(state[:2]).max() > MAX_POSITION_M or abs(state[2]) > MAX_POSITION_M:
         raise WireError(f"state: out of bounds, got {state.tolist()}")
-    return StateMessage(k, robot, state, roster)
+    since_tick_s = 0.0
+    if "since_tick_s" in msg:
+        since_tick_s = _float(msg, "since_tick_s", 0.0)
+        if since_tick_s > MAX_SINCE_TICK_S:
+            raise WireError(f"since_tick_s: must be <= {MAX_SINCE_TICK_S:g}, got {since_tick_s}")
+    return StateMessage(k, robot, state, roster, since_tick_s)
 
 
 def encode_best(k: int, number: int, robot: int, plan: np.ndarray) -> bytes:
