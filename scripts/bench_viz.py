@@ -64,11 +64,14 @@ def windowless_viewer() -> Iterator[tuple[subprocess.Popen[bytes], str]]:
 
 
 def same_record(a: RunRecord, b: RunRecord) -> bool:
-    return all(
-        np.array_equal(getattr(a, f.name), getattr(b, f.name))
-        for f in fields(RunRecord)
-        if f.name != "compute_s"
-    )
+    """Every field but the wall times equal, NaN equal to NaN."""
+    for f in fields(RunRecord):
+        if f.name in ("compute_s", "tick_late_s", "input_slack_s"):
+            continue
+        x, y = np.asarray(getattr(a, f.name)), np.asarray(getattr(b, f.name))
+        if not np.array_equal(x, y, equal_nan=x.dtype.kind == "f" and y.dtype.kind == "f"):
+            return False
+    return True
 
 
 def wall(duration_s: float, repeats: int) -> None:

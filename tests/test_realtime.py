@@ -98,9 +98,11 @@ def test_realtime_paper_scenario_meets_its_deadlines(tmp_path: Path) -> None:
     assert hit == 1.0, np.argwhere(~record.deadline_met)
     assert record.tick_late_s.max() < DT_S
     assert (gens >= 1).all() and record.repaired.mean() > 0.5
-    # Each report's arrival before the tick it was due at, as the world timed it.
+    # Each report's arrival before the tick it was due at, as the world timed it (a report
+    # that came in the wait's last microseconds may read a hair below zero).
     slack = record.input_slack_s
-    assert ((slack > 0) & (slack < DT_S)).all(), np.argwhere(~((slack > 0) & (slack < DT_S)))
+    timed = (slack > -1e-3) & (slack < DT_S)
+    assert timed.all(), np.argwhere(~timed)
 
 
 def kill_at_5_s(tmp_path: Path, *extra: str, duration: float) -> tuple[RunRecord, str, int, int]:

@@ -244,7 +244,7 @@ BAD_STATES: list[tuple[str, bytes, str]] = [
     ("huge array", raw(**state_fields(state=pack_array(np.zeros(100_000)))), "exceeds"),
     ("published before its tick", raw(**state_fields(since_tick_s=-0.001)), "since_tick_s"),
     ("since tick NaN", raw(**state_fields(since_tick_s=float("nan"))), "since_tick_s"),
-    ("since tick an hour", raw(**state_fields(since_tick_s=3600.0)), "since_tick_s"),
+    ("since tick inf", raw(**state_fields(since_tick_s=float("inf"))), "since_tick_s"),
     ("since tick as int", raw(**state_fields(since_tick_s=0)), "since_tick_s: must be a float"),
     ("ext type", msgpack.packb({"v": msgpack.ExtType(5, b"x")}), "extension|msgpack"),
 ]

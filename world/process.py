@@ -174,7 +174,7 @@ class World:
                 deadline = tick = None
                 if self.mode == "realtime":
                     tick = t0 + k * dt_s
-                    self._idle_until(tick, step=k - 1)  # late reports of k - 1 are dropped
+                    self._idle_until(tick, step=k)  # late reports of k - 1: counted, dropped
                     self.tick_late_s[k] = max(0.0, time.perf_counter() - tick)
                     deadline = tick + dt_s
                 self.roster = np.array([j in self.presence.ready for j in robots])

@@ -40,7 +40,6 @@ WORLD = "world"  # the sender of states, telemetry and the scenario
 BOUND_TOLERANCE = 1e-9
 # |x|, |y| beyond this are not a robot on a floor: garbage.
 MAX_POSITION_M = 1e6
-MAX_SINCE_TICK_S = 60.0  # a state published later than this after its tick is not plausible
 # Longest cost history a report may carry (the SQP baseline need not run L generations).
 MAX_HISTORY = 4096
 MAX_SCENARIO_BYTES = 1 << 20
@@ -330,11 +329,8 @@ def decode_state(
     _finite(state, "state")
     if np.abs(state[:2]).max() > MAX_POSITION_M or abs(state[2]) > MAX_POSITION_M:
         raise WireError(f"state: out of bounds, got {state.tolist()}")
-    since_tick_s = 0.0
-    if "since_tick_s" in msg:
-        since_tick_s = _float(msg, "since_tick_s", 0.0)
-        if since_tick_s > MAX_SINCE_TICK_S:
-            raise WireError(f"since_tick_s: must be <= {MAX_SINCE_TICK_S:g}, got {since_tick_s}")
+    # Finite and >= 0; no upper cap: a world far behind its schedule is still the world.
+    since_tick_s = _float(msg, "since_tick_s", 0.0) if "since_tick_s" in msg else 0.0
     return StateMessage(k, robot, state, roster, since_tick_s)
 
 
@@ -381,9 +377,9 @@ def _canonical_best(
     decode_best; None for anything else (decode_best then finds the reason). Never accepts what
     the full checks refuse: the same caps, types (an int, not a bool or float), key set, shape,
     box and tolerance."""
-    data = payload if type(payload) is bytes else _to_bytes(payload)
-    if len(data) > limits.max_bytes("best"):
+    if len(payload) > limits.max_bytes("best"):  # before a ZBytes is copied out
         return None
+    data = payload if isinstance(payload, bytes) else _to_bytes(payload)
     try:
         msg = msgpack.unpackb(data, raw=False, strict_map_key=True, ext_hook=_refuse_ext)
     except Exception:  # malformed: the full checks say how
