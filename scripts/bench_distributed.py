@@ -23,10 +23,11 @@ import zenoh
 
 from agents.inprocess import run_inprocess
 from scripts.cli import check_duration
-from scripts.launch import PROJECT_ROOT, free_port
+from scripts.launch import free_port
 from world.record import RunRecord
 from world.runtime import Presence, session_config
 from world.scenario import Scenario, default_scenario, with_overrides
+from world.spawn import child_environment
 from world.wire import KeySpace, WireError, decode_telemetry, new_run_id
 
 
@@ -45,7 +46,7 @@ def distributed_run(duration_s: float, scenario: Scenario, out: Path) -> dict[st
     spawned = time.perf_counter()
     launcher = subprocess.Popen(
         [sys.executable, "-m", "scripts.launch", *argv, "--run-id", keys.run_id],
-        env={**os.environ, "PYTHONPATH": str(PROJECT_ROOT)},
+        env=child_environment(),
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
     )

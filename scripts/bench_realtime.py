@@ -34,9 +34,8 @@ import numpy as np
 from scripts.cli import check_duration, fail, find_child
 from world.record import RunRecord
 from world.runtime import check_endpoint, check_lease
+from world.spawn import child_environment
 from world.wire import WireError
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def run(robots: int, duration_s: float, timeout_s: float, router: str | None) -> dict[str, Any]:
@@ -47,7 +46,7 @@ def run(robots: int, duration_s: float, timeout_s: float, router: str | None) ->
         argv += ["--robots", str(robots), "--duration", f"{duration_s:g}", "--out", str(out)]
         if router is not None:
             argv += ["--router", router]
-        env = {**os.environ, "PYTHONPATH": str(ROOT)}
+        env = child_environment()
         start = time.perf_counter()
         try:
             done = subprocess.run(
@@ -93,7 +92,7 @@ def frozen_agent(lease_s: float, timeout_s: float) -> dict[str, Any]:
         out = Path(tmp) / "run.npz"
         argv = [sys.executable, "-m", "scripts.launch", "--mode", "realtime", "--duration", "12"]
         argv += ["--lease", f"{lease_s:g}", "--out", str(out)]
-        env = {**os.environ, "PYTHONPATH": str(ROOT)}
+        env = child_environment()
         proc = subprocess.Popen(argv, env=env, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL)
         assert proc.stderr is not None
         text, stopped_at, detected_at, resumed_at = "", None, None, 0.0

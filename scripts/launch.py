@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
-import os
 import queue
 import signal
 import socket
@@ -51,9 +50,9 @@ from world.runtime import (
     session_config,
 )
 from world.scenario import Scenario, ScenarioError, check_faults
+from world.spawn import child_environment
 from world.wire import KeySpace, Limits, WireError, decode_telemetry, new_run_id
 
-PROJECT_ROOT = Path(__file__).resolve().parents[1]
 # SIGINT/SIGTERM to the launcher: every process gone within this, SIGKILL after it.
 STOP_GRACE_S = 4.5
 MAX_RESTARTS = 10
@@ -370,10 +369,7 @@ class Children:
     def __init__(self) -> None:
         self.procs: dict[str, subprocess.Popen[bytes]] = {}
         self.commands: dict[str, tuple[str, list[str]]] = {}
-        self.env = dict(os.environ)
-        self.env["PYTHONPATH"] = os.pathsep.join(
-            p for p in (str(PROJECT_ROOT), os.environ.get("PYTHONPATH", "")) if p
-        )
+        self.env = child_environment()
 
     def start(self, name: str, module: str, options: list[str]) -> None:
         self.commands[name] = (module, options)

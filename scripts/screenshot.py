@@ -23,8 +23,9 @@ import numpy as np
 
 from scripts.cli import fail
 from world.scenario import default_scenario, with_overrides
+from world.spawn import PROJECT_ROOT as ROOT
+from world.spawn import child_environment
 
-ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_OUT = ROOT / "viz" / "screenshot.png"
 DEFAULT_TOOL = ROOT.parent / "shared" / "tools" / "screenshot-rrd"
 SIZE = "1600x1000"
@@ -69,8 +70,7 @@ def main(argv: list[str] | None = None) -> int:
     rerun = shutil.which("rerun")
     if rerun is None:
         fail("no `rerun` on PATH: activate the virtual environment")
-    env = dict(os.environ, RUST_LOG="error")  # no log toasts over the views
-    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), env.get("PYTHONPATH", "")) if p)
+    env = child_environment(RUST_LOG="error")  # no log toasts over the views
     with tempfile.TemporaryDirectory(prefix="ccmpc-shot-") as tmp:
         record = args.record
         if record is None:

@@ -24,9 +24,10 @@ from agents.inprocess import run_inprocess
 from scripts.cli import find_child
 from world.record import RunRecord
 from world.scenario import Scenario, load_scenario, with_overrides
+from world.spawn import child_environment
 
 ROOT = Path(__file__).resolve().parents[1]
-ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
+ENV = child_environment()
 WALL_TIME_FIELDS = {"compute_s", "input_slack_s"}
 
 SMALL = """

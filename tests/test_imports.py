@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+
+from world.spawn import child_environment
 
 ROOT = Path(__file__).resolve().parents[1]
 MATH_MODULES = [
@@ -38,3 +41,14 @@ def test_math_modules_import_no_zenoh_no_rerun(module: str) -> None:
         [sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True
     )
     assert done.stdout.strip() == "", f"{module} pulls in {done.stdout.strip()}"
+
+
+def test_children_find_this_checkout_first_and_keep_the_callers_path(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.setenv("PYTHONPATH", "/elsewhere")
+    env = child_environment(RUST_LOG="error")
+    assert env["PYTHONPATH"].split(os.pathsep) == [str(ROOT), "/elsewhere"]
+    assert env["RUST_LOG"] == "error"
+    monkeypatch.delenv("PYTHONPATH")
+    assert child_environment()["PYTHONPATH"] == str(ROOT)

@@ -32,6 +32,7 @@ from viz.scene import step_scene
 from world.model import wrap_angle
 from world.record import RunRecord
 from world.scenario import Scenario, default_scenario, scenario_from_dict
+from world.spawn import child_environment
 from world.telemetry import telemetry_from_record
 from world.wire import encode_scenario, encode_telemetry
 
@@ -39,7 +40,7 @@ ROOT = Path(__file__).resolve().parents[1]
 # The binary itself: the `rerun` script beside the interpreter runs it as a child, which a kill
 # of the script would orphan.
 RERUN = Path(rerun_cli.__file__).with_name("rerun")
-ENV = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
+ENV = child_environment()
 
 # Logged at every step k = 0..K-1; the world view's pose entities also at t_K.
 PER_STEP = [

@@ -19,7 +19,6 @@ import signal
 import subprocess
 import sys
 import threading
-from pathlib import Path
 from types import TracebackType
 from typing import Protocol
 
@@ -28,11 +27,11 @@ import numpy as np
 from viz.options import VizOptions
 from viz.pipe import write_frame
 from world.scenario import Scenario
+from world.spawn import child_environment
 from world.telemetry import StepTelemetry
 from world.wire import encode_scenario, encode_telemetry
 
 log = logging.getLogger("viz")
-PROJECT_ROOT = Path(__file__).resolve().parents[1]
 MAX_PENDING_STEPS = 2_000
 _END = object()
 
@@ -100,10 +99,7 @@ class LoggerProcess:
         self.dropped = 0
         self._states = np.array(scenario.initial, dtype=float)
         self._queue: queue.Queue[object] = queue.Queue(maxsize=max_pending_steps)
-        env = dict(os.environ)
-        env["PYTHONPATH"] = os.pathsep.join(
-            p for p in (str(PROJECT_ROOT), os.environ.get("PYTHONPATH", "")) if p
-        )
+        env = child_environment()
         argv = [sys.executable, "-m", "viz", "--stdin", "--run-id", run_id]
         if recording_id is not None:
             argv += ["--recording-id", recording_id]
