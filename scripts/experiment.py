@@ -149,10 +149,13 @@ def run_row(case: str, record: RunRecord, done: TaskDone | None) -> dict[str, An
 
 
 def case_summary(
-    case: str, records: list[RunRecord], dones: list[TaskDone | None]
+    case: str,
+    records: list[RunRecord],
+    dones: list[TaskDone | None],
+    rows: list[dict[str, Any]],
 ) -> dict[str, Any]:
-    """Per-case statistics over its runs (E_T std with ddof = 1; 0 for a single run)."""
-    rows = [run_row(case, r, d) for r, d in zip(records, dones, strict=True)]
+    """Per-case statistics over its runs (E_T std with ddof = 1; 0 for a single run); rows are
+    the runs' run_row, in the order of records."""
     e_t = np.array([row["E_T"] for row in rows])
     compute_ms = 1e3 * np.concatenate([r.compute_s.ravel() for r in records])
     residual = np.concatenate([r.terminal_residual.ravel() for r in records])
@@ -226,8 +229,11 @@ def write_summary(
     extra: dict[str, Any],
 ) -> dict[str, Any]:
     """summary.json (cases, runs, campaign facts) and summary.csv (one row per case)."""
-    cases = [case_summary(c, records[c], dones[c]) for c in records]
-    runs = [run_row(c, r, d) for c in records for r, d in zip(records[c], dones[c], strict=True)]
+    rows = {
+        c: [run_row(c, r, d) for r, d in zip(records[c], dones[c], strict=True)] for c in records
+    }
+    cases = [case_summary(c, records[c], dones[c], rows[c]) for c in records]
+    runs = [row for c in records for row in rows[c]]
     summary = {**extra, "cases": cases, "runs": runs}
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     with (out / "summary.csv").open("w", newline="") as f:
