@@ -219,13 +219,13 @@ def test_a_signal_ends_a_realtime_run_within_5_s_with_a_complete_record_and_a_va
         assert logged is not None and logged.steps == list(range(steps)), steps
 
 
-def test_a_deadline_counts_from_the_receipt_of_the_state() -> None:
-    """A main loop that gets to its state late (still finishing a generation) must not move
-    its deadline past the world's tick: the deadline counts from the Zenoh callback's stamp."""
+def deadline_of_a_state(*, since_tick_s: float | None, busy_s: float) -> tuple[float, float, float]:
+    """A realtime Mailbox of robot 0 gets its state of step 0 (sent since_tick_s after the
+    tick) through a timed callback, and handles it busy_s later: (before, deadline, after),
+    before and after bracketing the callback."""
     scenario = default_scenario()
     keys = KeySpace(new_run_id())
     inbox, stop = Inbox(), StopFlag()
-    options = AgentOptions(mode="realtime")
     mailbox = Mailbox(
         robot=0,
         scenario=scenario,
@@ -234,45 +234,34 @@ def test_a_deadline_counts_from_the_receipt_of_the_state() -> None:
         presence=Presence(keys),
         drops=DropCounter(logging.getLogger("test")),
         stop=stop,
-        options=options,
+        options=AgentOptions(mode="realtime"),
     )
+    state = np.array(scenario.initial[0])
+    sample = SimpleNamespace(payload=encode_state(0, 0, state, since_tick_s=since_tick_s))
     before = time.perf_counter()
-    sample = SimpleNamespace(payload=encode_state(0, 0, np.array(scenario.initial[0])))
     inbox.on_timed_sample(("state", 0))(sample)
     after = time.perf_counter()
-    time.sleep(0.05)  # the main loop is busy
+    time.sleep(busy_s)
     mailbox.handle(inbox.get(stop))
     mailbox.begin_step()
-    budget = scenario.run.dt_s - options.margin_s
-    assert before + budget <= mailbox.deadline <= after + budget
+    assert mailbox.deadline is not None
+    return before, mailbox.deadline, after
+
+
+def test_a_deadline_counts_from_the_receipt_of_the_state() -> None:
+    """A main loop that gets to its state late (still finishing a generation) must not move
+    its deadline past the world's tick: the deadline counts from the Zenoh callback's stamp."""
+    before, deadline, after = deadline_of_a_state(since_tick_s=None, busy_s=0.05)
+    budget = default_scenario().run.dt_s - AgentOptions().margin_s
+    assert before + budget <= deadline <= after + budget
 
 
 def test_a_deadline_counts_from_the_tick_when_the_state_left_after_it() -> None:
     """With many robots the world's states go out one by one; the last robot's deadline must
     still be the world's (its tick + dt), not its own state's arrival + dt."""
-    scenario = default_scenario()
-    keys = KeySpace(new_run_id())
-    inbox, stop = Inbox(), StopFlag()
-    options = AgentOptions(mode="realtime")
-    mailbox = Mailbox(
-        robot=0,
-        scenario=scenario,
-        keys=keys,
-        inbox=inbox,
-        presence=Presence(keys),
-        drops=DropCounter(logging.getLogger("test")),
-        stop=stop,
-        options=options,
-    )
-    state = np.array(scenario.initial[0])
-    sample = SimpleNamespace(payload=encode_state(0, 0, state, since_tick_s=0.04))
-    before = time.perf_counter()
-    inbox.on_timed_sample(("state", 0))(sample)
-    after = time.perf_counter()
-    mailbox.handle(inbox.get(stop))
-    mailbox.begin_step()
-    budget = scenario.run.dt_s - options.margin_s - 0.04
-    assert before + budget <= mailbox.deadline <= after + budget
+    before, deadline, after = deadline_of_a_state(since_tick_s=0.04, busy_s=0.0)
+    budget = default_scenario().run.dt_s - AgentOptions().margin_s - 0.04
+    assert before + budget <= deadline <= after + budget
 
 
 def test_freeze_heap_leaves_a_full_collection_nothing_of_start_up_to_walk() -> None:
