@@ -255,7 +255,7 @@ class World:
                 return
             self._handle(event, step=k)
 
-    def _apply(self, k: int, deadline: float | None = None) -> None:
+    def _apply(self, k: int, deadline: float | None) -> None:
         per_step = self.per_step
         for j in range(self.scenario.robot_count):
             report = self.reports.get(j)

@@ -164,22 +164,21 @@ def build_record(
         error_robot=evaluation.error_robot,
         E_T=np.array(evaluation.E_T),
         dropped_messages=np.array(dropped_messages),
-        injected_drops=_or_zeros(injected_drops, robots, np.int64),
-        injected_delays=_or_zeros(injected_delays, robots, np.int64),
-        tick_late_s=_or_zeros(tick_late_s, steps, np.float64),
-        input_slack_s=(
-            np.full((steps, robots), np.nan)
-            if input_slack_s is None
-            else np.asarray(input_slack_s, dtype=np.float64)
-        ),
+        injected_drops=_or_full(injected_drops, robots, np.int64),
+        injected_delays=_or_full(injected_delays, robots, np.int64),
+        tick_late_s=_or_full(tick_late_s, steps, np.float64),
+        input_slack_s=_or_full(input_slack_s, (steps, robots), np.float64, np.nan),
         scenario=scenario.to_json(),
         **per_step,
     )
 
 
-def _or_zeros(values: np.ndarray | None, length: int, dtype: type) -> np.ndarray:
+def _or_full(
+    values: np.ndarray | None, shape: int | tuple[int, ...], dtype: type, fill: float = 0
+) -> np.ndarray:
+    """values as dtype, or, when there are none, `shape` filled with `fill`."""
     if values is None:
-        return np.zeros(length, dtype=dtype)
+        return np.full(shape, fill, dtype=dtype)
     return np.asarray(values, dtype=dtype)
 
 
