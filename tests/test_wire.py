@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 import subprocess
 import sys
 
@@ -16,8 +17,10 @@ from world.telemetry import StepTelemetry
 from world.wire import (
     DEFAULT_PREFIX,
     SCHEMA_VERSION,
+    DropCounter,
     KeySpace,
     Limits,
+    StaleStepError,
     StepReport,
     WireError,
     _canonical_best,
@@ -479,6 +482,26 @@ def test_bad_endpoints_are_refused(endpoint: str) -> None:
 def test_good_endpoints_pass() -> None:
     for endpoint in ("tcp/127.0.0.1:7447", "tcp/[::1]:0", "udp/host-a.local:7448"):
         assert check_endpoint(endpoint) == endpoint
+
+
+def test_stale_payloads_are_counted_and_bad_ones_logged_once_per_source(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    """In realtime every step ends with neighbours' bests in flight: those are counted, not
+    warned about; a bad payload is warned about once per source, even after stale ones."""
+    drops = DropCounter(logging.getLogger("drops"))
+    with caplog.at_level(logging.WARNING, logger="drops"):
+        for _ in range(3):
+            drops.drop("a/best", StaleStepError("stale: step 0, expected 1"))
+        assert not caplog.records
+        drops.drop("a/best", WireError("plan: not finite"))
+        drops.drop("a/best", WireError("plan: not finite"))
+        drops.drop("b/best", WireError("k: not an int"))
+    assert [r.getMessage().split(":")[0] for r in caplog.records] == [
+        "dropped a bad payload on a/best",
+        "dropped a bad payload on b/best",
+    ]
+    assert drops.total == 6 and drops.by_source == {"a/best": 5, "b/best": 1}
 
 
 def imported_after(statement: str) -> set[str]:

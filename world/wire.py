@@ -263,7 +263,8 @@ class StepReport:
 
     input: (2,) [v_mps, omega_radps] to apply over [t_k, t_k + dt); plan: (N, 2) final plan;
     cost_history: (H,) global-best cost per generation (NaN past the last); compute_s: wall time
-    of the step's optimisation; dropped_messages: bad payloads this agent has dropped so far.
+    of the step's optimisation; dropped_messages: bad or stale payloads this agent has dropped
+    so far.
     """
 
     k: int
@@ -792,18 +793,21 @@ def _dims(msg: dict[str, Any]) -> tuple[int, int, int]:
 
 
 class DropCounter:
-    """Bad payloads one process dropped: counted per source, each source logged once."""
+    """Payloads one process dropped, counted per source. A bad one is logged once per source; a
+    stale one (of a step the receiver has left) is only counted: in realtime every step ends
+    with neighbours' messages in flight, and a resumed process sends a few."""
 
     def __init__(self, logger: logging.Logger) -> None:
         self.logger = logger
         self.total = 0
         self.by_source: dict[str, int] = {}
+        self._logged: set[str] = set()
 
     def drop(self, source: str, error: WireError) -> None:
         self.total += 1
-        seen = self.by_source.get(source, 0)
-        self.by_source[source] = seen + 1
-        if seen == 0:
+        self.by_source[source] = self.by_source.get(source, 0) + 1
+        if source not in self._logged and not isinstance(error, StaleStepError):
+            self._logged.add(source)
             self.logger.warning(
                 "dropped a bad payload on %s: %s (further ones from it counted silently)",
                 source,
@@ -812,4 +816,4 @@ class DropCounter:
 
     def summary(self) -> str:
         parts = ", ".join(f"{source}: {n}" for source, n in sorted(self.by_source.items()))
-        return f"dropped {self.total} bad payloads ({parts or 'none'})"
+        return f"dropped {self.total} bad or stale payloads ({parts or 'none'})"
