@@ -49,6 +49,13 @@ def build_parser() -> argparse.ArgumentParser:
         "with faults, else unbounded while the neighbour is alive)",
     )
     parser.add_argument(
+        "--max-lag",
+        type=int,
+        metavar="GENERATIONS",
+        help="realtime: a round waits only for a neighbour whose newest best of the step is "
+        "more than this many generations behind, and uses each one's newest (default: 3)",
+    )
+    parser.add_argument(
         "--rejoin", action="store_true", help="a restart: do not wait for dead neighbours"
     )
     add_session_arguments(parser, listen_default=None, peer_default=DEFAULT_ENDPOINT)
@@ -63,7 +70,7 @@ def main(argv: list[str] | None = None) -> int:
             raise WireError(f"--robot: must be >= 0, got {args.robot}")
         if not args.startup_timeout > 0:
             raise WireError(f"--startup-timeout: must be > 0, got {args.startup_timeout}")
-        check_agent_timing(args.margin, args.round_budget)
+        check_agent_timing(args.margin, args.round_budget, args.max_lag, args.mode)
         keys = KeySpace(args.run_id, args.prefix)
         config = config_from_args(
             args,
@@ -80,6 +87,7 @@ def main(argv: list[str] | None = None) -> int:
         mode=args.mode,
         margin_s=args.margin,
         round_budget_s=args.round_budget,
+        max_lag=args.max_lag,
         world_grace_s=2 * args.lease + 1.0,  # the world's token may blink while a link heals
         rejoin=args.rejoin,
     )

@@ -65,6 +65,12 @@ log = logging.getLogger("agent")
 DEFAULT_MARGIN_S = 0.03
 # A round waits this long for a neighbour's best (realtime, or lockstep with faults).
 DEFAULT_ROUND_BUDGET_S = 0.01
+# Realtime: a round goes on without waiting while each neighbour's newest best of the step is
+# at most this many generations older than the round's (bounded staleness). Exact rounds make
+# each of the 10 agents on two cores sleep and wake once per generation, on a cold cache: 43.6-
+# 60.6 generations per step against 70.5-71.4 with 3 (three interleaved pairs of `python -m
+# scripts.launch --mode realtime --robots 10 --duration 10`), with E_T and e(t_f) alike.
+DEFAULT_MAX_LAG = 3
 GENERATION_SAFETY = 1.5
 FINISH_WINDOW = 5  # steps over which the time to finish a step is remembered
 REJOIN_WAIT_S = 1.0
@@ -92,9 +98,12 @@ class AgentOptions:
     """How an agent keeps time.
 
     mode: "lockstep" (full L generations, rounds wait for every live roster neighbour) or
-    "realtime" (stop before deadline = arrival of the step's state + dt - margin_s);
+    "realtime" (stop before deadline = the step's tick + dt - margin_s);
     round_budget_s: the longest a round waits for a neighbour's best before it uses the
     latest it has (None: wait while the neighbour is alive; lockstep without faults only);
+    max_lag: realtime, a round of number l waits only for neighbours whose newest best of the
+    step is older than l - max_lag, and uses each one's newest (None: DEFAULT_MAX_LAG in
+    realtime; lockstep rounds always wait for number l itself, so runs are reproducible);
     world_grace_s: how long the world's token may be gone (a link lost and coming back)
     before this agent gives up; rejoin: a restarted agent, whose neighbours may be dead.
     """
@@ -102,13 +111,15 @@ class AgentOptions:
     mode: str = "lockstep"
     margin_s: float = DEFAULT_MARGIN_S
     round_budget_s: float | None = None
+    max_lag: int | None = None
     world_grace_s: float = 3.0
     rejoin: bool = False
 
 
 class Mailbox:
     """What robot j has received: the states of its current step (and later ones), its
-    neighbours' bests of the current step, and each neighbour's newest best of any step."""
+    neighbours' bests of the current step (by number, and each one's newest), and each
+    neighbour's newest best of an earlier step."""
 
     def __init__(
         self,
@@ -144,9 +155,10 @@ class Mailbox:
         self.roster: np.ndarray | None = None
         self._participants: list[int] | None = None  # cached until the roster or presence changes
         self.bests: dict[tuple[int, int], np.ndarray] = {}
-        self.newest: dict[int, tuple[int, int, np.ndarray]] = {}  # i -> (k, l, plan)
+        self.step_newest: dict[int, tuple[int, np.ndarray]] = {}  # i -> (l, plan) of this step
+        self.newest: dict[int, tuple[int, int, np.ndarray]] = {}  # i -> (k, l, plan), k <= step
         self.next_bests: list[tuple[int, int, np.ndarray]] = []  # (l, i, plan) of step + 1
-        self.stale = 0  # neighbour bests used from an earlier number than asked for, this step
+        self.stale = 0  # neighbour bests used older than a round asked for, this step
         self.ignored_stale = 0  # messages of steps already past (a late or resumed sender)
         self.deadline: float | None = None
         self.world_gone_at: float | None = None
@@ -186,6 +198,7 @@ class Mailbox:
         if k != self.step:
             self.step = k
             self.bests = {}
+            self.step_newest = {}
         own = self.state_msgs[k][self.robot]
         self.roster = own.roster
         self._participants = None
@@ -230,6 +243,8 @@ class Mailbox:
         nbr_index, nbr_weight = self.nbr_index[self.robot], self.nbr_weight[self.robot]
         width = len(nbr_index)
         budget_s = self.options.round_budget_s
+        max_lag = self.options.max_lag
+        step_newest = self.step_newest_number
 
         def exchange(number: int, plans: np.ndarray) -> np.ndarray:
             self.number = number
@@ -239,25 +254,54 @@ class Mailbox:
                 until = time.perf_counter() + budget_s
             if self.deadline is not None:
                 until = self.deadline if until is None else min(until, self.deadline)
-            self.wait_for(
-                lambda: all((number, i) in self.bests for i in self.participants()), until
-            )
+            if max_lag is None:
+                self.wait_for(
+                    lambda: all((number, i) in self.bests for i in self.participants()), until
+                )
+                plan_of, wanted = self._plan_of, number
+            else:
+                wanted = max(0, number - max_lag)
+                self.wait_for(
+                    lambda: all(step_newest(i) >= wanted for i in self.participants()), until
+                )
+                plan_of = self._newest_plan_of
             out = np.zeros((1, width, *plans.shape[1:]))
             for slot in range(width):
                 if nbr_weight[slot] > 0:  # padding slots stay zero
-                    out[0, slot] = self._plan_of(int(nbr_index[slot]), number)
+                    out[0, slot] = plan_of(int(nbr_index[slot]), wanted)
             self.number = number + 1
             return out
 
         return exchange
 
+    def step_newest_number(self, i: int) -> int:
+        """The number of neighbour i's newest best of this step; -1 before its first."""
+        got = self.step_newest.get(i)
+        return -1 if got is None else got[0]
+
     def _plan_of(self, i: int, number: int) -> np.ndarray:
-        """Neighbour i's plan of `number`, or the newest it has: of this step (stale), or the
-        tail of an earlier step's, shifted as the world shifts a silent robot's plan."""
+        """Neighbour i's plan of `number`, or else the newest it has (stale)."""
         plan = self.bests.pop((number, i), None)
         if plan is not None:
             return plan
         self.stale += 1
+        return self._newest_known(i)
+
+    def _newest_plan_of(self, i: int, wanted: int) -> np.ndarray:
+        """Neighbour i's newest plan of this step (stale when its number is below `wanted`), or
+        else the newest it has."""
+        got = self.step_newest.get(i)
+        if got is not None and got[0] >= wanted:
+            return got[1]
+        self.stale += 1
+        return self._newest_known(i)
+
+    def _newest_known(self, i: int) -> np.ndarray:
+        """Neighbour i's newest plan: of this step, or the tail of an earlier step's, shifted
+        as the world shifts a silent robot's plan (zeros when it never sent one)."""
+        got = self.step_newest.get(i)
+        if got is not None:
+            return got[1]
         newest = self.newest.get(i)
         if newest is None:
             return np.zeros((self.limits.horizon_steps, 2))
@@ -271,8 +315,19 @@ class Mailbox:
         self.number = 0
         self.stale = 0
         self.in_step = False
-        self.bests = {(number, i): plan for number, i, plan in self.next_bests}
+        self.bests = {}
+        self.step_newest = {}
+        for number, i, plan in self.next_bests:
+            self.bests[(number, i)] = plan
+            self._note_newest(i, number, plan)
         self.next_bests = []
+
+    def _note_newest(self, i: int, number: int, plan: np.ndarray) -> None:
+        """Neighbour i's best of this step, number `number`: its newest if it is the latest."""
+        got = self.step_newest.get(i)
+        if got is None or number > got[0]:
+            self.step_newest[i] = (number, plan)
+            self.newest[i] = (self.step, number, plan)
 
     def handle(self, event: Event) -> None:
         kind, tag, value = event
@@ -314,14 +369,12 @@ class Mailbox:
                     numbers=numbers,
                     ahead=1 if window else 0,
                 )
-                seen = self.newest.get(sender)
-                if seen is None or (best.k, best.number) > seen[:2]:
-                    self.newest[sender] = (best.k, best.number, best.plan)
                 if best.k > self.step:
                     self.next_bests.append((best.number, sender, best.plan))
                     return
                 if (best.number, sender) in self.bests:
                     raise WireError(f"a second best of number {best.number}")
+                self._note_newest(sender, best.number, best.plan)
                 if best.number >= self.number:
                     self.bests[(best.number, sender)] = best.plan
         except WireError as exc:
@@ -456,6 +509,8 @@ def _run(
         or scenario.faults.drop_best_fraction + scenario.faults.delay_best_fraction > 0
     ):
         options = dataclasses.replace(options, round_budget_s=DEFAULT_ROUND_BUDGET_S)
+    if options.max_lag is None and options.mode == "realtime":
+        options = dataclasses.replace(options, max_lag=DEFAULT_MAX_LAG)
 
     mailbox = Mailbox(
         robot=robot,
@@ -477,8 +532,12 @@ def _run(
         for j in known
     ] + [session.declare_subscriber(keys.best(i), inbox.on_sample(("best", i))) for i in neighbors]
     block = zenoh.CongestionControl.BLOCK
+    # Realtime rounds take bests up to max_lag generations old, so a best may wait for Zenoh's
+    # batching (up to transport/link/tx/batching/time_limit, 1 ms) rather than wake the Zenoh
+    # thread for every put. Lockstep rounds wait for each best: there it is sent at once.
+    express = options.mode != "realtime"
     best_pub = FaultyPublisher(
-        session.declare_publisher(keys.best(robot), congestion_control=block, express=True),
+        session.declare_publisher(keys.best(robot), congestion_control=block, express=express),
         scenario,
         robot,
     )

@@ -131,6 +131,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="longest wait for a neighbour's best in a round (see python -m agents --help)",
     )
     group.add_argument(
+        "--max-lag",
+        type=int,
+        metavar="GENERATIONS",
+        help="realtime: how many generations old a neighbour's best may be before a round "
+        "waits for it (see python -m agents --help)",
+    )
+    group.add_argument(
         "--restart",
         action="store_true",
         help="restart an agent that dies; it rejoins at the world's current step",
@@ -232,7 +239,7 @@ def main(argv: list[str] | None = None) -> int:
     if not args.startup_timeout > 0:
         fail(f"--startup-timeout: must be > 0, got {args.startup_timeout}")
     try:
-        check_agent_timing(args.margin, args.round_budget)
+        check_agent_timing(args.margin, args.round_budget, args.max_lag, args.mode)
         keys = KeySpace(args.run_id or new_run_id(), args.prefix)
         network = Network.from_args(
             args, robots=scenario.robot_count, lease_s=check_lease(args.lease)
@@ -245,6 +252,8 @@ def main(argv: list[str] | None = None) -> int:
         agent_timing += ["--margin", f"{args.margin:g}"]
     if args.round_budget is not None:
         agent_timing += ["--round-budget", f"{args.round_budget:g}"]
+    if args.max_lag is not None:
+        agent_timing += ["--max-lag", str(args.max_lag)]
     return run_distributed(
         scenario,
         keys,

@@ -33,7 +33,7 @@ from world.convergence import THRESHOLD
 from world.record import RunRecord
 from world.runtime import Inbox, Presence, StopFlag, freeze_heap
 from world.scenario import default_scenario
-from world.wire import DropCounter, KeySpace, encode_state, new_run_id
+from world.wire import DropCounter, KeySpace, encode_best, encode_state, new_run_id
 
 SMALL_RT = """
 [run]
@@ -262,6 +262,103 @@ def test_a_deadline_counts_from_the_tick_when_the_state_left_after_it() -> None:
     before, deadline, after = deadline_of_a_state(since_tick_s=0.04, busy_s=0.0)
     budget = default_scenario().run.dt_s - AgentOptions().margin_s - 0.04
     assert before + budget <= deadline <= after + budget
+
+
+def mailbox_with_neighbours(options: AgentOptions) -> Mailbox:
+    """Robot 0 of the paper's ring (neighbours 1 and 4, both alive) at step 0, not yet in a
+    step (no deadline): its rounds wait only for their round budget."""
+    scenario = default_scenario()
+    keys = KeySpace(new_run_id())
+    mailbox = Mailbox(
+        robot=0,
+        scenario=scenario,
+        keys=keys,
+        inbox=Inbox(),
+        presence=Presence(keys),
+        drops=DropCounter(logging.getLogger("test")),
+        stop=StopFlag(),
+        options=options,
+    )
+    mailbox.presence.alive.update({1, 4})
+    return mailbox
+
+
+def plan_numbered(number: int, k: int = 0) -> np.ndarray:
+    """A plan in the box that says which best it is: v = 0.01 * number + 0.001 * k."""
+    plan = np.zeros((default_scenario().mpc.horizon_steps, 2))
+    plan[:, 0] = 0.01 * number + 0.001 * k
+    return plan
+
+
+def deliver(mailbox: Mailbox, sender: int, number: int, k: int = 0) -> None:
+    payload = encode_best(k, number, sender, plan_numbered(number, k))
+    mailbox.handle(("data", ("best", sender), payload))
+
+
+def timed_round(mailbox: Mailbox, number: int) -> tuple[float, np.ndarray]:
+    """(seconds the round took, the speed each neighbour slot's plan starts with)."""
+    exchange = mailbox.exchange(lambda number, plan: None)
+    start = time.perf_counter()
+    out = exchange(number, np.zeros((1, default_scenario().mpc.horizon_steps, 2)))
+    return time.perf_counter() - start, out[0, :, 0, 0]
+
+
+BUDGET_S = 0.3
+
+
+def test_a_realtime_round_uses_bests_within_the_lag_without_waiting() -> None:
+    """Bounded staleness: a round of number l goes on at once while each neighbour's newest
+    best of the step is at least l - max_lag, with that newest; an older one makes it wait
+    (for the budget) and counts as stale."""
+    options = AgentOptions(mode="realtime", round_budget_s=BUDGET_S, max_lag=2)
+    mailbox = mailbox_with_neighbours(options)
+    for sender in (1, 4):
+        deliver(mailbox, sender, 0)
+    deliver(mailbox, 1, 1)
+    took_s, speeds = timed_round(mailbox, 2)  # wants number 0 or later: both have it
+    assert took_s < BUDGET_S / 2
+    assert speeds.tolist() == [0.01, 0.0]  # slots in neighbour order: 1 (its number 1), 4
+    assert mailbox.stale == 0
+    took_s, speeds = timed_round(mailbox, 3)  # wants number 1: robot 4 has only 0
+    assert took_s >= BUDGET_S
+    assert speeds.tolist() == [0.01, 0.0] and mailbox.stale == 1
+    deliver(mailbox, 4, 2)
+    took_s, speeds = timed_round(mailbox, 3)
+    assert took_s < BUDGET_S / 2
+    assert speeds.tolist() == [0.01, 0.02] and mailbox.stale == 1
+
+
+def test_a_lockstep_round_waits_for_the_same_number() -> None:
+    """Without a lag (lockstep), a round of number l uses number l only: an older best is used
+    once the budget runs out, and counted stale."""
+    mailbox = mailbox_with_neighbours(AgentOptions(round_budget_s=BUDGET_S))
+    for sender in (1, 4):
+        deliver(mailbox, sender, 0)
+    took_s, speeds = timed_round(mailbox, 0)
+    assert took_s < BUDGET_S / 2 and mailbox.stale == 0
+    deliver(mailbox, 1, 1)
+    took_s, speeds = timed_round(mailbox, 1)
+    assert took_s >= BUDGET_S
+    assert speeds.tolist() == [0.01, 0.0] and mailbox.stale == 1
+
+
+@pytest.mark.parametrize("max_lag", [None, 2])
+def test_a_best_of_the_next_step_is_not_used_in_this_one(max_lag: int | None) -> None:
+    """A neighbour already in step k + 1 has sent nothing of step k: this step's round falls
+    back to what the neighbour sent before (here nothing: zeros), not to its next plan."""
+    mode = "lockstep" if max_lag is None else "realtime"
+    options = AgentOptions(mode=mode, round_budget_s=0.05, max_lag=max_lag)
+    mailbox = mailbox_with_neighbours(options)
+    deliver(mailbox, 4, 0)
+    deliver(mailbox, 1, 5, k=1)
+    _, speeds = timed_round(mailbox, 0)
+    assert speeds.tolist() == [0.0, 0.0]
+    mailbox.next_step()  # step 1: robot 1's early best is its newest now
+    deliver(mailbox, 4, 0, k=1)
+    _, speeds = timed_round(mailbox, 0)
+    assert speeds.tolist() == pytest.approx([0.051, 0.001])
+    # Lockstep asked for number 0 and got robot 1's 5 (the newest it has): stale.
+    assert mailbox.stale == (1 if max_lag is None else 0)
 
 
 def test_freeze_heap_leaves_a_full_collection_nothing_of_start_up_to_walk() -> None:

@@ -25,10 +25,11 @@ class RunRecord:
     opening plan (the shifted previous plan, unrepaired); cost: (K, M) its cost J_j;
     cost_history: (K, M, L) global-best cost after each generation (NaN past the last one run);
     compute_s: (K, M) wall time of each robot's optimisation; deadline_met: (K, M) bool;
-    stale_bests: (K, M) neighbour bests used from an earlier generation than asked for;
+    stale_bests: (K, M) neighbour bests used older than a round asked for (its own number in
+    lockstep, at most max_lag fewer in realtime);
     input_missing: (K, M) bool, the world applied the plan's tail (or a stop) instead;
-    dropped_messages: () bad payloads dropped; injected_drops, injected_delays: (M,) best
-    messages each robot's fault injection dropped or delayed (scenario [faults]); tick_late_s:
+    dropped_messages: () bad or stale payloads dropped; injected_drops, injected_delays: (M,)
+    best messages each robot's fault injection dropped or delayed (scenario [faults]); tick_late_s:
     (K,) how late the world published step k's states against its wall-clock schedule
     (realtime mode; 0 in lockstep); input_slack_s: (K, M) how long before step k's deadline
     (the next tick) robot j's report reached the world (realtime mode; NaN in lockstep and for

@@ -118,12 +118,25 @@ def add_session_arguments(
     )
 
 
-def check_agent_timing(margin_s: float | None, round_budget_s: float | None) -> None:
-    """An agent's --margin and --round-budget (None: not given)."""
+def check_agent_timing(
+    margin_s: float | None,
+    round_budget_s: float | None,
+    max_lag: int | None = None,
+    mode: str = "realtime",
+) -> None:
+    """An agent's --margin, --round-budget and --max-lag (None: not given) in `mode`."""
     if margin_s is not None and not 0 <= margin_s < 10:
         raise WireError(f"--margin: must be in [0, 10) seconds, got {margin_s}")
     if round_budget_s is not None and not 0 <= round_budget_s <= 60:
         raise WireError(f"--round-budget: must be in [0, 60] seconds, got {round_budget_s}")
+    if max_lag is not None:
+        if mode != "realtime":
+            raise WireError(
+                "--max-lag: only with --mode realtime (lockstep rounds wait for the same "
+                "generation's bests, so that runs are reproducible)"
+            )
+        if not 0 <= max_lag <= 1000:
+            raise WireError(f"--max-lag: must be in [0, 1000] generations, got {max_lag}")
 
 
 def check_lease(lease_s: float) -> float:
