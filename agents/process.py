@@ -558,7 +558,7 @@ def _run(
         _steps(scenario, robot, mailbox, best_pub, report_pub)
     finally:
         best_pub.close()
-        if drops.total:
+        if drops.bad:  # stale ones are expected: in realtime every step ends with some
             log.warning("%s", drops.summary())
         for entity in (ready, alive, best_pub.publisher, report_pub, *subscribers, watch):
             entity.undeclare()

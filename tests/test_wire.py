@@ -501,7 +501,9 @@ def test_stale_payloads_are_counted_and_bad_ones_logged_once_per_source(
         "dropped a bad payload on a/best",
         "dropped a bad payload on b/best",
     ]
-    assert drops.total == 6 and drops.by_source == {"a/best": 5, "b/best": 1}
+    assert drops.total == 6 and drops.bad == 3
+    assert drops.by_source == {"a/best": 5, "b/best": 1}
+    assert drops.summary().startswith("dropped 3 bad and 3 stale payloads")
 
 
 def imported_after(statement: str) -> set[str]:

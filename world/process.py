@@ -349,8 +349,10 @@ def run_world(
     missing = int(world.per_step["input_missing"][: world.done].sum())
     if missing:
         log.warning("%d robot-steps without a report followed their plan's tail", missing)
-    if world.drops.total or world.agent_drops.any():
+    if world.drops.bad:  # the agents name their own bad payloads
         log.warning(
-            "%s; the agents reported %d", world.drops.summary(), int(world.agent_drops.sum())
+            "%s; the agents dropped %d bad or stale payloads",
+            world.drops.summary(),
+            int(world.agent_drops.sum()),
         )
     return code

@@ -800,13 +800,17 @@ class DropCounter:
     def __init__(self, logger: logging.Logger) -> None:
         self.logger = logger
         self.total = 0
+        self.bad = 0  # of total, those not merely stale
         self.by_source: dict[str, int] = {}
         self._logged: set[str] = set()
 
     def drop(self, source: str, error: WireError) -> None:
         self.total += 1
         self.by_source[source] = self.by_source.get(source, 0) + 1
-        if source not in self._logged and not isinstance(error, StaleStepError):
+        if isinstance(error, StaleStepError):
+            return
+        self.bad += 1
+        if source not in self._logged:
             self._logged.add(source)
             self.logger.warning(
                 "dropped a bad payload on %s: %s (further ones from it counted silently)",
@@ -816,4 +820,6 @@ class DropCounter:
 
     def summary(self) -> str:
         parts = ", ".join(f"{source}: {n}" for source, n in sorted(self.by_source.items()))
-        return f"dropped {self.total} bad or stale payloads ({parts or 'none'})"
+        return (
+            f"dropped {self.bad} bad and {self.total - self.bad} stale payloads ({parts or 'none'})"
+        )
