@@ -261,6 +261,7 @@ class Mailbox:
                 plan_of, wanted = self._plan_of, number
             else:
                 wanted = max(0, number - max_lag)
+                self.drain()
                 self.wait_for(
                     lambda: all(step_newest(i) >= wanted for i in self.participants()), until
                 )
@@ -329,7 +330,25 @@ class Mailbox:
             self.step_newest[i] = (number, plan)
             self.newest[i] = (self.step, number, plan)
 
-    def handle(self, event: Event) -> None:
+    def drain(self) -> None:
+        """Handle every event already queued, but of several bests from one neighbour decode
+        only the last (the newest: each sender's bests come in order), or, when that is of the
+        next step or is dropped, the last before it that is of this step. A lagging round uses
+        each neighbour's newest best, so the others would be decoded for nothing."""
+        queued: dict[int, list[Event]] = {}
+        while (event := self.inbox.poll()) is not None:
+            kind, tag, _ = event
+            if kind == "data" and tag[0] == "best":
+                queued.setdefault(tag[1], []).append(event)
+            else:
+                self.handle(event)
+        for events in queued.values():
+            for event in reversed(events):
+                if self.handle(event):
+                    break
+
+    def handle(self, event: Event) -> bool:
+        """Apply one event; True when it was a best of this step, taken."""
         kind, tag, value = event
         if kind == "presence":
             left = self.presence.update(tag, value)
@@ -340,7 +359,7 @@ class Mailbox:
                 self.world_gone_at = None
             if left is not None and left != "world":
                 log.info("%s left the run during step %d", left, self.step)
-            return
+            return False
         received_s = None
         if kind == "timed":
             value, received_s = value
@@ -371,17 +390,19 @@ class Mailbox:
                 )
                 if best.k > self.step:
                     self.next_bests.append((best.number, sender, best.plan))
-                    return
+                    return False
                 if (best.number, sender) in self.bests:
                     raise WireError(f"a second best of number {best.number}")
                 self._note_newest(sender, best.number, best.plan)
                 if best.number >= self.number:
                     self.bests[(best.number, sender)] = best.plan
+                return True
         except WireError as exc:
             if isinstance(exc, StaleStepError):
                 self.ignored_stale += 1  # sent before its sender knew the step was over
             key = self.keys.state(sender) if what == "state" else self.keys.best(sender)
             self.drops.drop(key, exc)
+        return False
 
 
 def fetch_scenario(

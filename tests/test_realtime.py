@@ -342,6 +342,32 @@ def test_a_lockstep_round_waits_for_the_same_number() -> None:
     assert speeds.tolist() == [0.01, 0.0] and mailbox.stale == 1
 
 
+def queue_best(mailbox: Mailbox, sender: int, number: int, k: int = 0) -> None:
+    payload = encode_best(k, number, sender, plan_numbered(number, k))
+    mailbox.inbox.on_sample(("best", sender))(SimpleNamespace(payload=payload))
+
+
+def test_a_realtime_round_decodes_only_each_neighbours_newest_queued_best() -> None:
+    """Of the bests queued from one neighbour only the last is decoded (a bad one before it
+    is never read, so never counted); when the last is of the next step, or bad, the newest
+    of this step before it is taken."""
+    mailbox = mailbox_with_neighbours(AgentOptions(mode="realtime", round_budget_s=0.05))
+    mailbox.inbox.on_sample(("best", 1))(SimpleNamespace(payload=b"not msgpack"))
+    for number in (0, 1, 2):
+        queue_best(mailbox, 1, number)
+    queue_best(mailbox, 4, 0)
+    queue_best(mailbox, 4, 1)
+    queue_best(mailbox, 4, 7, k=1)  # robot 4 is already in the next step
+    mailbox.drain()
+    assert mailbox.step_newest_number(1) == 2 and mailbox.step_newest_number(4) == 1
+    assert mailbox.drops.total == 0 and len(mailbox.next_bests) == 1
+    assert mailbox.inbox.poll() is None
+    queue_best(mailbox, 1, 3)
+    mailbox.inbox.on_sample(("best", 1))(SimpleNamespace(payload=b"not msgpack"))
+    mailbox.drain()
+    assert mailbox.step_newest_number(1) == 3 and mailbox.drops.bad == 1
+
+
 @pytest.mark.parametrize("max_lag", [None, 2])
 def test_a_best_of_the_next_step_is_not_used_in_this_one(max_lag: int | None) -> None:
     """A neighbour already in step k + 1 has sent nothing of step k: this step's round falls

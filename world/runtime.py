@@ -313,6 +313,13 @@ class Inbox:
     def on_presence(self, sample: zenoh.Sample) -> None:
         self._queue.put(("presence", str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))
 
+    def poll(self) -> Event | None:
+        """The next event if one is queued, else None (no wait)."""
+        try:
+            return self._queue.get_nowait()
+        except queue.Empty:
+            return None
+
     def get(self, stop: StopFlag, deadline: float | None = None) -> Event | None:
         """The next event; None once `deadline` (perf_counter) passes. Raises StopRequestedError."""
         while True:
