@@ -67,9 +67,10 @@ DEFAULT_MARGIN_S = 0.03
 DEFAULT_ROUND_BUDGET_S = 0.01
 # Realtime: a round goes on without waiting while each neighbour's newest best of the step is
 # at most this many generations older than the round's (bounded staleness). Exact rounds make
-# each of the 10 agents on two cores sleep and wake once per generation, on a cold cache: 43.6-
-# 60.6 generations per step against 70.5-71.4 with 3 (three interleaved pairs of `python -m
-# scripts.launch --mode realtime --robots 10 --duration 10`), with E_T and e(t_f) alike.
+# each of the 10 agents on two cores sleep and wake once per generation, on a cold cache:
+# 43.6-72.5 generations per step against 71.3-93.1 with 3 (four interleaved pairs of `python
+# -m scripts.launch --mode realtime --robots 10 --duration 10`), E_T and e(t_f) alike; lags of
+# 6 and 12 did no better (README, Decisions).
 DEFAULT_MAX_LAG = 3
 GENERATION_SAFETY = 1.5
 FINISH_WINDOW = 5  # steps over which the time to finish a step is remembered
