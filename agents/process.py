@@ -119,8 +119,8 @@ class AgentOptions:
 
 class Mailbox:
     """What robot j has received: the states of its current step (and later ones), its
-    neighbours' bests of the current step (by number, and each one's newest), and each
-    neighbour's newest best of an earlier step."""
+    neighbours' bests of the current step by number, and each neighbour's newest best (of this
+    step or an earlier one)."""
 
     def __init__(
         self,
@@ -156,7 +156,6 @@ class Mailbox:
         self.roster: np.ndarray | None = None
         self._participants: list[int] | None = None  # cached until the roster or presence changes
         self.bests: dict[tuple[int, int], np.ndarray] = {}
-        self.step_newest: dict[int, tuple[int, np.ndarray]] = {}  # i -> (l, plan) of this step
         self.newest: dict[int, tuple[int, int, np.ndarray]] = {}  # i -> (k, l, plan), k <= step
         self.next_bests: list[tuple[int, int, np.ndarray]] = []  # (l, i, plan) of step + 1
         self.stale = 0  # neighbour bests used older than a round asked for, this step
@@ -199,7 +198,6 @@ class Mailbox:
         if k != self.step:
             self.step = k
             self.bests = {}
-            self.step_newest = {}
         own = self.state_msgs[k][self.robot]
         self.roster = own.roster
         self._participants = None
@@ -245,7 +243,7 @@ class Mailbox:
         width = len(nbr_index)
         budget_s = self.options.round_budget_s
         max_lag = self.options.max_lag
-        step_newest = self.step_newest_number
+        newest_number = self.step_newest_number
 
         def exchange(number: int, plans: np.ndarray) -> np.ndarray:
             self.number = number
@@ -264,7 +262,7 @@ class Mailbox:
                 wanted = max(0, number - max_lag)
                 self.drain()
                 self.wait_for(
-                    lambda: all(step_newest(i) >= wanted for i in self.participants()), until
+                    lambda: all(newest_number(i) >= wanted for i in self.participants()), until
                 )
                 plan_of = self._newest_plan_of
             out = np.zeros((1, width, *plans.shape[1:]))
@@ -278,8 +276,8 @@ class Mailbox:
 
     def step_newest_number(self, i: int) -> int:
         """The number of neighbour i's newest best of this step; -1 before its first."""
-        got = self.step_newest.get(i)
-        return -1 if got is None else got[0]
+        got = self.newest.get(i)
+        return got[1] if got is not None and got[0] == self.step else -1
 
     def _plan_of(self, i: int, number: int) -> np.ndarray:
         """Neighbour i's plan of `number`, or else the newest it has (stale)."""
@@ -292,18 +290,15 @@ class Mailbox:
     def _newest_plan_of(self, i: int, wanted: int) -> np.ndarray:
         """Neighbour i's newest plan of this step (stale when its number is below `wanted`), or
         else the newest it has."""
-        got = self.step_newest.get(i)
-        if got is not None and got[0] >= wanted:
-            return got[1]
+        got = self.newest.get(i)
+        if got is not None and got[0] == self.step and got[1] >= wanted:
+            return got[2]
         self.stale += 1
         return self._newest_known(i)
 
     def _newest_known(self, i: int) -> np.ndarray:
         """Neighbour i's newest plan: of this step, or the tail of an earlier step's, shifted
         as the world shifts a silent robot's plan (zeros when it never sent one)."""
-        got = self.step_newest.get(i)
-        if got is not None:
-            return got[1]
         newest = self.newest.get(i)
         if newest is None:
             return np.zeros((self.limits.horizon_steps, 2))
@@ -318,7 +313,6 @@ class Mailbox:
         self.stale = 0
         self.in_step = False
         self.bests = {}
-        self.step_newest = {}
         for number, i, plan in self.next_bests:
             self.bests[(number, i)] = plan
             self._note_newest(i, number, plan)
@@ -326,9 +320,8 @@ class Mailbox:
 
     def _note_newest(self, i: int, number: int, plan: np.ndarray) -> None:
         """Neighbour i's best of this step, number `number`: its newest if it is the latest."""
-        got = self.step_newest.get(i)
-        if got is None or number > got[0]:
-            self.step_newest[i] = (number, plan)
+        got = self.newest.get(i)
+        if got is None or got[0] < self.step or number > got[1]:
             self.newest[i] = (self.step, number, plan)
 
     def drain(self) -> None:
