@@ -47,7 +47,6 @@ from world.wire import (
     DropCounter,
     KeySpace,
     Limits,
-    StaleStepError,
     StateMessage,
     StepReport,
     WireError,
@@ -159,7 +158,6 @@ class Mailbox:
         self.newest: dict[int, tuple[int, int, np.ndarray]] = {}  # i -> (k, l, plan), k <= step
         self.next_bests: list[tuple[int, int, np.ndarray]] = []  # (l, i, plan) of step + 1
         self.stale = 0  # neighbour bests used older than a round asked for, this step
-        self.ignored_stale = 0  # messages of steps already past (a late or resumed sender)
         self.deadline: float | None = None
         self.world_gone_at: float | None = None
 
@@ -391,9 +389,7 @@ class Mailbox:
                 if best.number >= self.number:
                     self.bests[(best.number, sender)] = best.plan
                 return True
-        except WireError as exc:
-            if isinstance(exc, StaleStepError):
-                self.ignored_stale += 1  # sent before its sender knew the step was over
+        except WireError as exc:  # a stale one was sent before its sender knew the step ended
             key = self.keys.state(sender) if what == "state" else self.keys.best(sender)
             self.drops.drop(key, exc)
         return False
