@@ -119,10 +119,7 @@ def add_session_arguments(
 
 
 def check_agent_timing(
-    margin_s: float | None,
-    round_budget_s: float | None,
-    max_lag: int | None = None,
-    mode: str = "realtime",
+    margin_s: float | None, round_budget_s: float | None, max_lag: int | None, mode: str
 ) -> None:
     """An agent's --margin, --round-budget and --max-lag (None: not given) in `mode`."""
     if margin_s is not None and not 0 <= margin_s < 10:
