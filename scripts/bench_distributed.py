@@ -24,6 +24,7 @@ import zenoh
 from agents.inprocess import run_inprocess
 from scripts.cli import check_duration
 from scripts.launch import free_port
+from world.host_cpu import step_shares_percent
 from world.record import RunRecord
 from world.runtime import Presence, session_config
 from world.scenario import Scenario, default_scenario, with_overrides
@@ -92,6 +93,7 @@ def distributed_run(duration_s: float, scenario: Scenario, out: Path) -> dict[st
         "wall_s": wall_s,
         "round_ms": wall_s / rounds * 1e3,
         "agent_step_ms": float(record.compute_s.mean() * 1e3),
+        **(step_shares_percent(record.cpu_stolen, record.cpu_idle) or {}),
         "E_T": float(record.E_T),
     }
 
@@ -141,6 +143,9 @@ def main(argv: list[str] | None = None) -> int:
             f"load average  {results['loadavg_1min_before']:.1f} before, "
             f"{results['loadavg_1min_after']:.1f} after (2 cores: above 2 means contention)"
         )
+        stolen = results.get("distributed_cpu_stolen_percent")
+        if stolen is not None:
+            print(f"host CPU      {stolen:.1f} % stolen by the hypervisor in the distributed run")
     return 0
 
 

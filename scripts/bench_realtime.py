@@ -5,9 +5,10 @@
 
 For each robot count it launches `scripts.launch --mode realtime --robots N` and reads the
 record: the deadline hit rate, the generations completed per robot-step, the inputs missing,
-and e(t) at the start and at the end. The largest count that meets every deadline with the
-full L generations is searched upwards from 1. A run that fails is reported with the
-launcher's last error line.
+e(t) at the start and at the end, and how much of the machine's CPU time the hypervisor took
+(steal: on a virtual machine it decides whether a count holds in a given minute). The largest
+count that meets every deadline with the full L generations is searched upwards from 1. A run
+that fails is reported with the launcher's last error line.
 
 --lease: the paper's scenario in real time; agent 1 is SIGSTOPped at t = 3 s for twice the
 lease, then resumed. Reports how long after the SIGSTOP the world named it gone (its
@@ -32,6 +33,7 @@ from typing import Any
 import numpy as np
 
 from scripts.cli import check_duration, fail, find_child
+from world.host_cpu import step_shares_percent
 from world.record import RunRecord
 from world.runtime import check_endpoint, check_lease
 from world.spawn import child_environment
@@ -76,6 +78,7 @@ def run(robots: int, duration_s: float, timeout_s: float, router: str | None) ->
         "error_end": round(float(record.error[-1]), 3),
         "tick_late_max_ms": round(1000 * float(record.tick_late_s.max(initial=0.0)), 1),
         "input_slack_min_ms": _min_ms(record.input_slack_s),
+        **(step_shares_percent(record.cpu_stolen, record.cpu_idle) or {}),
         "launcher_wall_s": round(wall_s, 1),
     }
 

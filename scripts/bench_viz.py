@@ -36,7 +36,7 @@ from scripts.launch import free_port
 from viz.live import LoggerProcess
 from viz.options import VizOptions
 from viz.sinks import wait_listening
-from world.record import RunRecord
+from world.record import MACHINE_FIELDS, RunRecord
 from world.scenario import default_scenario, with_overrides
 from world.telemetry import telemetry_from_record
 
@@ -66,7 +66,7 @@ def windowless_viewer() -> Iterator[tuple[subprocess.Popen[bytes], str]]:
 def same_record(a: RunRecord, b: RunRecord) -> bool:
     """Every field but the wall times equal, NaN equal to NaN."""
     for f in fields(RunRecord):
-        if f.name in ("compute_s", "tick_late_s", "input_slack_s"):
+        if f.name in MACHINE_FIELDS:
             continue
         x, y = np.asarray(getattr(a, f.name)), np.asarray(getattr(b, f.name))
         if not np.array_equal(x, y, equal_nan=x.dtype.kind == "f" and y.dtype.kind == "f"):

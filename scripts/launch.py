@@ -35,6 +35,7 @@ from scripts.cli import (
 )
 from viz.options import VizOptions, VizOptionsError, add_viz_arguments, logger_argv
 from viz.options import viz_options_from_args as parse_viz_options
+from world.host_cpu import step_shares_percent
 from world.record import RunRecord
 from world.runtime import (
     DEFAULT_LEASE_S,
@@ -201,6 +202,19 @@ def _slack_line(slack_s: np.ndarray) -> str:
     return f"input slack   min {low:.1f} ms, median {median:.1f} ms before the tick"
 
 
+def _host_cpu_line(record: RunRecord) -> str:
+    """How much of the machine's CPU time the hypervisor took and how much stayed idle: a
+    run on a robbed machine reaches fewer generations with nothing in it changed."""
+    shares = step_shares_percent(record.cpu_stolen, record.cpu_idle)
+    if shares is None:
+        return "host CPU      - (no /proc/stat on this machine)"
+    return (
+        f"host CPU      {shares['cpu_stolen_percent']:.1f} % stolen by the hypervisor (at most "
+        f"{shares['cpu_stolen_max_step_percent']:.0f} % in a step), "
+        f"{shares['cpu_idle_percent']:.1f} % idle"
+    )
+
+
 def realtime_summary(record: RunRecord) -> str:
     """Deadlines and generations of a run (per robot-step), the fault counters."""
     gens = record.generations[~record.input_missing]
@@ -213,6 +227,7 @@ def realtime_summary(record: RunRecord) -> str:
         f"stale bests   {int(record.stale_bests.sum())}, world tick late max "
         f"{1000 * float(record.tick_late_s.max(initial=0.0)):.1f} ms",
         _slack_line(record.input_slack_s),
+        _host_cpu_line(record),
         f"faults        {int(record.injected_drops.sum())} bests dropped, "
         f"{int(record.injected_delays.sum())} delayed; {int(record.dropped_messages)} "
         "bad or stale payloads ignored",

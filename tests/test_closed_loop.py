@@ -23,7 +23,7 @@ from agents.problem import (
 )
 from agents.repair import repair_plans
 from world.errors import error_norm, performance_index, robot_errors
-from world.record import RunRecord
+from world.record import MACHINE_FIELDS, RunRecord
 from world.scenario import Scenario, default_scenario, scenario_from_dict
 
 
@@ -39,7 +39,7 @@ def test_same_seed_gives_bit_identical_records() -> None:
     first = run_inprocess(scenario)
     second = run_inprocess(scenario)
     for f in fields(RunRecord):
-        if f.name == "compute_s":  # wall time, the one field that is not deterministic
+        if f.name in MACHINE_FIELDS:  # wall times: the fields that are not deterministic
             continue
         np.testing.assert_array_equal(getattr(first, f.name), getattr(second, f.name), f.name)
 

@@ -22,13 +22,12 @@ import pytest
 
 from agents.inprocess import run_inprocess
 from scripts.cli import find_child
-from world.record import RunRecord
+from world.record import MACHINE_FIELDS, RunRecord
 from world.scenario import Scenario, load_scenario, with_overrides
 from world.spawn import child_environment
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = child_environment()
-WALL_TIME_FIELDS = {"compute_s", "input_slack_s"}
 
 SMALL = """
 [run]
@@ -87,7 +86,7 @@ def assert_same_record(
     """Bit-identical arrays (dtype, shape, bytes) but for wall times and `ignore`."""
     for field in fields(RunRecord):
         name = field.name
-        if name in WALL_TIME_FIELDS | ignore:
+        if name in MACHINE_FIELDS | ignore:
             continue
         a, b = getattr(got, name), getattr(want, name)
         if name == "scenario":

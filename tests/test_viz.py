@@ -30,7 +30,7 @@ from viz.options import VizOptions, VizOptionsError, logger_argv
 from viz.pipe import write_frame
 from viz.scene import step_scene
 from world.model import wrap_angle
-from world.record import RunRecord
+from world.record import MACHINE_FIELDS, RunRecord
 from world.scenario import Scenario, default_scenario, scenario_from_dict
 from world.spawn import child_environment
 from world.telemetry import telemetry_from_record
@@ -395,7 +395,7 @@ def test_killing_the_viewer_mid_run_changes_nothing(tmp_path: Path) -> None:
             record = run_inprocess(scenario, on_step=on_step)
             viz_s = time.perf_counter() - start
     for f in fields(RunRecord):
-        if f.name != "compute_s":  # wall time, the one field that is not deterministic
+        if f.name not in MACHINE_FIELDS:  # wall times: the fields that are not deterministic
             np.testing.assert_array_equal(getattr(record, f.name), getattr(plain, f.name), f.name)
     assert viz.dropped == 0 and viz.process.returncode == 0
     check_complete(out, scenario)
@@ -571,7 +571,7 @@ def test_distributed_run_is_recorded_and_a_killed_viewer_changes_nothing(tmp_pat
     assert viewer.poll() is not None and 2 in steps  # killed at step 2 of 20
     record = RunRecord.load(npz)
     for f in fields(RunRecord):
-        if f.name not in ("compute_s", "dropped_messages"):
+        if f.name not in MACHINE_FIELDS | {"dropped_messages"}:
             np.testing.assert_array_equal(
                 getattr(record, f.name), getattr(expected, f.name), f.name
             )

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
+from world.host_cpu import CpuTimes, cpu_shares, read_cpu_times
 from world.plant import advance_plant, aged_plan
 from world.record import RunRecord, build_record, per_step_arrays
 from world.runtime import (
@@ -112,6 +113,9 @@ class World:
         self.injected = np.zeros((2, robots), dtype=np.int64)  # drops, delays
         self.tick_late_s = np.zeros(steps)
         self.input_slack_s = np.full((steps, robots), np.nan)
+        self.cpu_stolen = np.full(steps, np.nan)
+        self.cpu_idle = np.full(steps, np.nan)
+        self._cpu_mark: CpuTimes | None = None  # the CPU times when the current step began
         self.received: dict[int, float] = {}  # robot -> when its report of this step came
         self.late_reports = 0
         # Each robot's last plan (N, 2) and the step it was made for: its tail when silent.
@@ -137,6 +141,8 @@ class World:
             injected_delays=self.injected[1].copy(),
             tick_late_s=self.tick_late_s[:k].copy(),
             input_slack_s=self.input_slack_s[:k].copy(),
+            cpu_stolen=self.cpu_stolen[:k].copy(),
+            cpu_idle=self.cpu_idle[:k].copy(),
         )
 
     def run(self, session: zenoh.Session, *, startup_timeout_s: float) -> None:
@@ -177,6 +183,7 @@ class World:
                     self._idle_until(tick, step=k)  # late reports of k - 1: counted, dropped
                     self.tick_late_s[k] = max(0.0, time.perf_counter() - tick)
                     deadline = tick + dt_s
+                self._step_begins(k)
                 self.roster = np.array([j in self.presence.ready for j in robots])
                 for j in robots:
                     since_tick_s = None if tick is None else time.perf_counter() - tick
@@ -188,6 +195,7 @@ class World:
                 self._apply(k, deadline)
                 telemetry.put(encode_telemetry(self.telemetry(k)))
             final = self.scenario.step_count
+            self._step_begins(final)
             for j in robots:
                 state_pubs[j].put(encode_state(final, j, self.states[final, j], self.roster))
             self.running = False
@@ -196,6 +204,13 @@ class World:
             token.undeclare()
             for entity in (*subscribers, queryable, presence, *state_pubs, telemetry):
                 entity.undeclare()
+
+    def _step_begins(self, k: int) -> None:
+        """Step k begins (k = K: the run ends): step k - 1's CPU shares, from its beginning."""
+        now = read_cpu_times()
+        if k > 0:
+            self.cpu_stolen[k - 1], self.cpu_idle[k - 1] = cpu_shares(self._cpu_mark, now)
+        self._cpu_mark = now
 
     def telemetry(self, k: int) -> StepTelemetry:
         per_step = self.per_step

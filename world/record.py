@@ -33,8 +33,11 @@ class RunRecord:
     (K,) how late the world published step k's states against its wall-clock schedule
     (realtime mode; 0 in lockstep); input_slack_s: (K, M) how long before step k's deadline
     (the next tick) robot j's report reached the world (realtime mode; NaN in lockstep and for
-    a report that did not come in time): what the agents' margin leaves; scenario: the
-    resolved scenario as JSON.
+    a report that did not come in time): what the agents' margin leaves; cpu_stolen,
+    cpu_idle: (K,) the shares of the machine's CPU time (all cores, Linux's /proc/stat) during
+    step k that the hypervisor took from this machine and that nothing used (measured by the
+    world process; NaN in-process, off Linux and in older records); scenario: the resolved
+    scenario as JSON.
     """
 
     t: np.ndarray
@@ -60,6 +63,8 @@ class RunRecord:
     injected_delays: np.ndarray
     tick_late_s: np.ndarray
     input_slack_s: np.ndarray
+    cpu_stolen: np.ndarray
+    cpu_idle: np.ndarray
     scenario: str
 
     def save(self, path: str | Path) -> None:
@@ -86,6 +91,8 @@ class RunRecord:
         values.setdefault("injected_delays", np.zeros(robots, dtype=np.int64))
         values.setdefault("tick_late_s", np.zeros(len(values["inputs"])))
         values.setdefault("input_slack_s", np.full(values["inputs"].shape[:2], np.nan))
+        values.setdefault("cpu_stolen", np.full(len(values["inputs"]), np.nan))
+        values.setdefault("cpu_idle", np.full(len(values["inputs"]), np.nan))
         values["scenario"] = str(values["scenario"])
         try:
             return cls(**values)
@@ -95,6 +102,11 @@ class RunRecord:
 
     def resolved_scenario(self) -> Scenario:
         return scenario_from_json(self.scenario)
+
+
+# Fields that measure the machine a run ran on, not the run: they differ between two runs of
+# the same scenario and seed, whose other fields are bit-identical.
+MACHINE_FIELDS = frozenset({"compute_s", "tick_late_s", "input_slack_s", "cpu_stolen", "cpu_idle"})
 
 
 @dataclass(frozen=True)
@@ -148,6 +160,8 @@ def build_record(
     injected_delays: np.ndarray | None = None,
     tick_late_s: np.ndarray | None = None,
     input_slack_s: np.ndarray | None = None,
+    cpu_stolen: np.ndarray | None = None,
+    cpu_idle: np.ndarray | None = None,
 ) -> RunRecord:
     """Assemble a record; per_step holds the (K, M, ...) arrays named in RunRecord."""
     evaluation = evaluate_states(scenario, states)
@@ -169,6 +183,8 @@ def build_record(
         injected_delays=_or_full(injected_delays, robots, np.int64),
         tick_late_s=_or_full(tick_late_s, steps, np.float64),
         input_slack_s=_or_full(input_slack_s, (steps, robots), np.float64, np.nan),
+        cpu_stolen=_or_full(cpu_stolen, steps, np.float64, np.nan),
+        cpu_idle=_or_full(cpu_idle, steps, np.float64, np.nan),
         scenario=scenario.to_json(),
         **per_step,
     )

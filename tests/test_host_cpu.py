@@ -1,0 +1,81 @@
+"""The machine's CPU shares (stolen, idle) that the world records step by step."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import fields
+from pathlib import Path
+
+import numpy as np
+
+from agents.inprocess import run_inprocess
+from world.host_cpu import CpuTimes, cpu_shares, read_cpu_times, step_shares_percent
+from world.record import RunRecord
+from world.scenario import default_scenario, with_overrides
+
+# The first lines of a real /proc/stat (2 CPUs): user nice system idle iowait irq softirq steal
+# guest guest_nice. Guest time is already counted in user and nice.
+STAT = """cpu  4038251 1256416 409895 3395961 10654 0 56026 392892 7 3
+cpu0 2063776 628608 206508 1649871 7387 0 27396 195592 0 0
+cpu1 1974475 627808 203387 1746089 3266 0 28630 197299 0 0
+intr 123 4 5
+"""
+
+
+def stat_file(tmp_path: Path, text: str) -> Path:
+    path = tmp_path / "stat"
+    path.write_text(text)
+    return path
+
+
+def test_the_aggregate_line_is_read_by_kind(tmp_path: Path) -> None:
+    times = read_cpu_times(stat_file(tmp_path, STAT))
+    busy = 4038251 + 1256416 + 409895 + 0 + 56026
+    assert times == CpuTimes(busy=busy, idle=3395961 + 10654, stolen=392892)
+
+
+def test_shares_are_fractions_of_all_the_time_that_passed() -> None:
+    before = CpuTimes(busy=100, idle=50, stolen=10)
+    after = CpuTimes(busy=130, idle=60, stolen=20)  # 30 busy, 10 idle, 10 stolen
+    assert cpu_shares(before, after) == (10 / 50, 10 / 50)
+
+
+def test_no_reading_or_no_tick_between_readings_gives_nan(tmp_path: Path) -> None:
+    same = CpuTimes(busy=1, idle=2, stolen=3)
+    for before, after in [(None, same), (same, None), (same, same)]:
+        assert all(math.isnan(share) for share in cpu_shares(before, after))
+    assert read_cpu_times(tmp_path / "absent") is None
+    for bad in ["", "intr 1 2 3\n", "cpu 1 2 3\n", "cpu 1 2 x 4 5 6 7 8\n"]:
+        assert read_cpu_times(stat_file(tmp_path, bad)) is None, bad
+
+
+def test_this_machine_is_read_where_it_has_a_proc_stat() -> None:
+    if not Path("/proc/stat").exists():
+        assert read_cpu_times() is None
+        return
+    first = read_cpu_times()
+    assert first is not None and min(first.busy, first.idle, first.stolen) >= 0
+
+
+def test_step_shares_skip_unmeasured_steps_and_say_when_there_are_none() -> None:
+    stolen = np.array([0.1, np.nan, 0.3])
+    idle = np.array([0.2, np.nan, 0.4])
+    assert step_shares_percent(stolen, idle) == {
+        "cpu_stolen_percent": 20.0,
+        "cpu_stolen_max_step_percent": 30.0,
+        "cpu_idle_percent": 30.0,
+    }
+    assert step_shares_percent(np.full(3, np.nan), np.full(3, np.nan)) is None
+
+
+def test_records_carry_the_shares_and_older_records_load_without_them(tmp_path: Path) -> None:
+    record = run_inprocess(with_overrides(default_scenario(3), duration_s=0.4))
+    assert np.isnan(record.cpu_stolen).all() and record.cpu_stolen.shape == (2,)
+    path = tmp_path / "run.npz"
+    record.save(path)
+    older = {f.name: getattr(record, f.name) for f in fields(record)}
+    del older["cpu_stolen"], older["cpu_idle"]
+    np.savez(tmp_path / "older.npz", **older)
+    for loaded in (RunRecord.load(path), RunRecord.load(tmp_path / "older.npz")):
+        assert loaded.cpu_stolen.shape == loaded.cpu_idle.shape == (2,)
+        assert np.isnan(loaded.cpu_stolen).all() and np.isnan(loaded.cpu_idle).all()
