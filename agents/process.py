@@ -544,7 +544,7 @@ def _run(
     ] + [session.declare_subscriber(keys.best(i), inbox.on_sample(("best", i))) for i in neighbors]
     block = zenoh.CongestionControl.BLOCK
     # Realtime rounds take bests up to max_lag generations old, so a best may wait for Zenoh's
-    # batching (up to transport/link/tx/batching/time_limit, 1 ms) rather than wake the Zenoh
+    # batching (up to transport/link/tx/queue/batching/time_limit, 1 ms) rather than wake the Zenoh
     # thread for every put. Lockstep rounds wait for each best: there it is sent at once.
     express = options.mode != "realtime"
     best_pub = FaultyPublisher(
