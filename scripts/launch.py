@@ -202,17 +202,28 @@ def _slack_line(slack_s: np.ndarray) -> str:
     return f"input slack   min {low:.1f} ms, median {median:.1f} ms before the tick"
 
 
-def _host_cpu_line(record: RunRecord) -> str:
-    """How much of the machine's CPU time the hypervisor took and how much stayed idle: a
-    run on a robbed machine reaches fewer generations with nothing in it changed."""
+def host_cpu_lines(record: RunRecord) -> list[str]:
+    """How much of the machine's CPU time the hypervisor took and how much stayed idle (a run
+    on a robbed machine reaches fewer generations with nothing in it changed); with missed
+    deadlines, the steal of the steps that missed one against the others'."""
     shares = step_shares_percent(record.cpu_stolen, record.cpu_idle)
     if shares is None:
-        return "host CPU      - (no /proc/stat on this machine)"
-    return (
+        return ["host CPU      - (no /proc/stat on this machine)"]
+    lines = [
         f"host CPU      {shares['cpu_stolen_percent']:.1f} % stolen by the hypervisor (at most "
         f"{shares['cpu_stolen_max_step_percent']:.0f} % in a step), "
         f"{shares['cpu_idle_percent']:.1f} % idle"
-    )
+    ]
+    missed = ~record.deadline_met.all(axis=1) & np.isfinite(record.cpu_stolen)
+    others = record.deadline_met.all(axis=1) & np.isfinite(record.cpu_stolen)
+    if missed.any():
+        other = f"{100 * record.cpu_stolen[others].mean():.1f} %" if others.any() else "-"
+        count = int(missed.sum())
+        lines.append(
+            f"              {count} step{'s' if count > 1 else ''} with a missed deadline: "
+            f"{100 * record.cpu_stolen[missed].mean():.1f} % stolen, the other steps {other}"
+        )
+    return lines
 
 
 def realtime_summary(record: RunRecord) -> str:
@@ -227,7 +238,7 @@ def realtime_summary(record: RunRecord) -> str:
         f"stale bests   {int(record.stale_bests.sum())}, world tick late max "
         f"{1000 * float(record.tick_late_s.max(initial=0.0)):.1f} ms",
         _slack_line(record.input_slack_s),
-        _host_cpu_line(record),
+        *host_cpu_lines(record),
         f"faults        {int(record.injected_drops.sum())} bests dropped, "
         f"{int(record.injected_delays.sum())} delayed; {int(record.dropped_messages)} "
         "bad or stale payloads ignored",

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import fields
 from pathlib import Path
@@ -9,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from agents.inprocess import run_inprocess
+from scripts.launch import host_cpu_lines
 from world.host_cpu import CpuTimes, cpu_shares, read_cpu_times, step_shares_percent
 from world.record import RunRecord
 from world.scenario import default_scenario, with_overrides
@@ -79,3 +81,22 @@ def test_records_carry_the_shares_and_older_records_load_without_them(tmp_path: 
     for loaded in (RunRecord.load(path), RunRecord.load(tmp_path / "older.npz")):
         assert loaded.cpu_stolen.shape == loaded.cpu_idle.shape == (2,)
         assert np.isnan(loaded.cpu_stolen).all() and np.isnan(loaded.cpu_idle).all()
+
+
+def test_the_summary_sets_the_steal_of_steps_that_missed_a_deadline_against_the_others() -> None:
+    record = run_inprocess(with_overrides(default_scenario(3), duration_s=0.8))  # 4 steps
+    assert host_cpu_lines(record) == ["host CPU      - (no /proc/stat on this machine)"]
+    met = np.ones((4, 3), dtype=bool)
+    robbed = dataclasses.replace(
+        record,
+        cpu_stolen=np.array([0.02, 0.30, np.nan, 0.04]),
+        cpu_idle=np.array([0.10, 0.05, np.nan, 0.15]),
+        deadline_met=met,
+    )
+    assert host_cpu_lines(robbed) == [
+        "host CPU      12.0 % stolen by the hypervisor (at most 30 % in a step), 10.0 % idle"
+    ]
+    met[1, 2] = met[2, 0] = False  # step 2 has no reading: left out of both
+    assert host_cpu_lines(dataclasses.replace(robbed, deadline_met=met))[1] == (
+        "              1 step with a missed deadline: 30.0 % stolen, the other steps 3.0 %"
+    )
