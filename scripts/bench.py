@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import time
 
 import numpy as np
@@ -16,7 +15,7 @@ import numpy as np
 from agents.controller import robot_rng, solve_step
 from agents.inprocess import run_inprocess
 from agents.problem import step_problem
-from world.host_cpu import cpu_shares, read_cpu_times
+from world.host_cpu import describe_shares, interval_shares_percent, read_cpu_times
 from world.scenario import Scenario, default_scenario, with_overrides
 from world.wire import Limits, decode_best, encode_best
 
@@ -106,8 +105,9 @@ def main(argv: list[str] | None = None) -> int:
     results = {"generation_us_one_robot": generation_us_single_robot(scenario)}
     results.update({f"best_message_{k}": v for k, v in best_message_us(scenario).items()})
     results.update({f"inprocess_{k}": v for k, v in inprocess_run(scenario).items()})
-    # The same code is up to twice as slow in minutes when the hypervisor takes CPU time.
-    results["cpu_stolen_percent"] = 100 * cpu_shares(before, read_cpu_times())[0]
+    # What the hypervisor took meanwhile, beside the figures (left out where not measured).
+    after = read_cpu_times()
+    results.update(interval_shares_percent(before, after))
     if args.json:
         print(json.dumps(results, indent=2))
     else:
@@ -123,9 +123,7 @@ def main(argv: list[str] | None = None) -> int:
             f"({results['inprocess_real_time_factor']:.1f}x real time, "
             f"{results['inprocess_us_per_robot_generation_batched']:.0f} us per robot-generation)"
         )
-        stolen = results["cpu_stolen_percent"]
-        if math.isfinite(stolen):
-            print(f"host CPU: {stolen:.1f} % of the machine's CPU time stolen by the hypervisor")
+        print(f"host CPU: {describe_shares(interval_shares_percent(before, after))}")
     return 0
 
 

@@ -24,7 +24,7 @@ import zenoh
 from agents.inprocess import run_inprocess
 from scripts.cli import check_duration
 from scripts.launch import free_port
-from world.host_cpu import step_shares_percent
+from world.host_cpu import describe_shares, step_shares_percent
 from world.record import RunRecord
 from world.runtime import Presence, session_config
 from world.scenario import Scenario, default_scenario, with_overrides
@@ -143,9 +143,13 @@ def main(argv: list[str] | None = None) -> int:
             f"load average  {results['loadavg_1min_before']:.1f} before, "
             f"{results['loadavg_1min_after']:.1f} after (2 cores: above 2 means contention)"
         )
-        stolen = results.get("distributed_cpu_stolen_percent")
-        if stolen is not None:
-            print(f"host CPU      {stolen:.1f} % stolen by the hypervisor in the distributed run")
+        shares = {
+            key.removeprefix("distributed_"): value
+            for key, value in results.items()
+            if key.startswith("distributed_cpu_")
+        }
+        if shares:
+            print(f"host CPU      {describe_shares(shares)} in the distributed run")
     return 0
 
 

@@ -35,7 +35,7 @@ from scripts.cli import (
 )
 from viz.options import VizOptions, VizOptionsError, add_viz_arguments, logger_argv
 from viz.options import viz_options_from_args as parse_viz_options
-from world.host_cpu import step_shares_percent
+from world.host_cpu import describe_shares, step_shares_percent
 from world.record import RunRecord
 from world.runtime import (
     DEFAULT_LEASE_S,
@@ -203,25 +203,21 @@ def _slack_line(slack_s: np.ndarray) -> str:
 
 
 def host_cpu_lines(record: RunRecord) -> list[str]:
-    """How much of the machine's CPU time the hypervisor took and how much stayed idle (a run
-    on a robbed machine reaches fewer generations with nothing in it changed); with missed
-    deadlines, the steal of the steps that missed one against the others'."""
-    shares = step_shares_percent(record.cpu_stolen, record.cpu_idle)
-    if shares is None:
-        return ["host CPU      - (no /proc/stat on this machine)"]
+    """How much of the machine's CPU time the hypervisor took and how much stayed idle (the
+    same code reaches fewer generations on a robbed machine); with missed deadlines, the steal
+    of the steps that missed one against that of the steps that met all."""
     lines = [
-        f"host CPU      {shares['cpu_stolen_percent']:.1f} % stolen by the hypervisor (at most "
-        f"{shares['cpu_stolen_max_step_percent']:.0f} % in a step), "
-        f"{shares['cpu_idle_percent']:.1f} % idle"
+        f"host CPU      {describe_shares(step_shares_percent(record.cpu_stolen, record.cpu_idle))}"
     ]
-    missed = ~record.deadline_met.all(axis=1) & np.isfinite(record.cpu_stolen)
-    others = record.deadline_met.all(axis=1) & np.isfinite(record.cpu_stolen)
-    if missed.any():
-        other = f"{100 * record.cpu_stolen[others].mean():.1f} %" if others.any() else "-"
-        count = int(missed.sum())
+    measured = np.isfinite(record.cpu_stolen)
+    all_met = record.deadline_met.all(axis=1)
+    missed_steps, met_steps = measured & ~all_met, measured & all_met
+    if missed_steps.any():
+        count = int(missed_steps.sum())
+        met = f"{100 * record.cpu_stolen[met_steps].mean():.1f} %" if met_steps.any() else "-"
         lines.append(
             f"              {count} step{'s' if count > 1 else ''} with a missed deadline: "
-            f"{100 * record.cpu_stolen[missed].mean():.1f} % stolen, the other steps {other}"
+            f"{100 * record.cpu_stolen[missed_steps].mean():.1f} % stolen, the other steps {met}"
         )
     return lines
 

@@ -4,14 +4,20 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
 
 from agents.inprocess import run_inprocess
 from scripts.launch import host_cpu_lines
-from world.host_cpu import CpuTimes, cpu_shares, read_cpu_times, step_shares_percent
+from world.host_cpu import (
+    CpuTimes,
+    cpu_shares,
+    describe_shares,
+    interval_shares_percent,
+    read_cpu_times,
+    step_shares_percent,
+)
 from world.record import RunRecord
 from world.scenario import default_scenario, with_overrides
 
@@ -42,13 +48,27 @@ def test_shares_are_fractions_of_all_the_time_that_passed() -> None:
     assert cpu_shares(before, after) == (10 / 50, 10 / 50)
 
 
+def test_a_counter_that_went_back_counts_zero() -> None:
+    before = CpuTimes(busy=100, idle=50, stolen=10)
+    after = CpuTimes(busy=140, idle=45, stolen=20)  # idle (its iowait) went back by 5
+    assert cpu_shares(before, after) == (10 / 50, 0.0)
+
+
 def test_no_reading_or_no_tick_between_readings_gives_nan(tmp_path: Path) -> None:
     same = CpuTimes(busy=1, idle=2, stolen=3)
     for before, after in [(None, same), (same, None), (same, same)]:
         assert all(math.isnan(share) for share in cpu_shares(before, after))
     assert read_cpu_times(tmp_path / "absent") is None
-    for bad in ["", "intr 1 2 3\n", "cpu 1 2 3\n", "cpu 1 2 x 4 5 6 7 8\n"]:
+    for bad in [
+        "",
+        "intr 1 2 3\n",
+        "cpu 1 2 3\n",
+        "cpu 1 2 x 4 5 6 7 8\n",
+        "cpu 1 2 ² 4 5 6 7 8\n",
+    ]:
         assert read_cpu_times(stat_file(tmp_path, bad)) is None, bad
+    (tmp_path / "binary").write_bytes(b"cpu \xff\xfe 1 2 3 4 5 6 7 8\n")
+    assert read_cpu_times(tmp_path / "binary") is None
 
 
 def test_this_machine_is_read_where_it_has_a_proc_stat() -> None:
@@ -57,6 +77,19 @@ def test_this_machine_is_read_where_it_has_a_proc_stat() -> None:
         return
     first = read_cpu_times()
     assert first is not None and min(first.busy, first.idle, first.stolen) >= 0
+
+
+def test_an_interval_without_readings_leaves_its_shares_out() -> None:
+    before = CpuTimes(busy=100, idle=50, stolen=10)
+    after = CpuTimes(busy=130, idle=60, stolen=20)
+    assert interval_shares_percent(before, after) == {
+        "cpu_stolen_percent": 20.0,
+        "cpu_idle_percent": 20.0,
+    }
+    assert interval_shares_percent(None, after) == {}
+    assert describe_shares(interval_shares_percent(before, after)) == (
+        "20.0 % stolen by the hypervisor, 20.0 % idle"
+    )
 
 
 def test_step_shares_skip_unmeasured_steps_and_say_when_there_are_none() -> None:
@@ -75,7 +108,7 @@ def test_records_carry_the_shares_and_older_records_load_without_them(tmp_path: 
     assert np.isnan(record.cpu_stolen).all() and record.cpu_stolen.shape == (2,)
     path = tmp_path / "run.npz"
     record.save(path)
-    older = {f.name: getattr(record, f.name) for f in fields(record)}
+    older = {f.name: getattr(record, f.name) for f in dataclasses.fields(record)}
     del older["cpu_stolen"], older["cpu_idle"]
     np.savez(tmp_path / "older.npz", **older)
     for loaded in (RunRecord.load(path), RunRecord.load(tmp_path / "older.npz")):
@@ -85,7 +118,9 @@ def test_records_carry_the_shares_and_older_records_load_without_them(tmp_path: 
 
 def test_the_summary_sets_the_steal_of_steps_that_missed_a_deadline_against_the_others() -> None:
     record = run_inprocess(with_overrides(default_scenario(3), duration_s=0.8))  # 4 steps
-    assert host_cpu_lines(record) == ["host CPU      - (no /proc/stat on this machine)"]
+    assert host_cpu_lines(record) == [
+        "host CPU      not measured (no /proc/stat on this machine, or an in-process run)"
+    ]
     met = np.ones((4, 3), dtype=bool)
     robbed = dataclasses.replace(
         record,

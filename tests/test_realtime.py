@@ -75,9 +75,14 @@ def launch(tmp_path: Path, *extra: str):
 
 
 def complete(record: RunRecord, steps: int) -> None:
-    """No corrupt record: every step there, every state finite."""
+    """No corrupt record: every step there, every state finite, and (on Linux) every step's
+    CPU shares measured, the last one too when the run was stopped after it."""
     assert len(record.inputs) == steps
     assert np.isfinite(record.states).all() and np.isfinite(record.error).all()
+    if Path("/proc/stat").exists():
+        shares = np.stack([record.cpu_stolen, record.cpu_idle])
+        assert ((shares >= 0) & (shares <= 1)).all(), shares
+        assert (shares.sum(axis=0) <= 1 + 1e-12).all()
 
 
 def test_realtime_paper_scenario_meets_its_deadlines(tmp_path: Path) -> None:
@@ -103,11 +108,6 @@ def test_realtime_paper_scenario_meets_its_deadlines(tmp_path: Path) -> None:
     slack = record.input_slack_s
     timed = (slack > -1e-3) & (slack < DT_S)
     assert timed.all(), np.argwhere(~timed)
-    # The world measured how the machine's CPU time went in every step (on Linux).
-    if Path("/proc/stat").exists():
-        shares = np.stack([record.cpu_stolen, record.cpu_idle])
-        assert ((shares >= 0) & (shares <= 1)).all(), shares
-        assert (shares.sum(axis=0) <= 1 + 1e-12).all()
 
 
 def kill_at_5_s(tmp_path: Path, *extra: str, duration: float) -> tuple[RunRecord, str, int, int]:

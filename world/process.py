@@ -115,7 +115,8 @@ class World:
         self.input_slack_s = np.full((steps, robots), np.nan)
         self.cpu_stolen = np.full(steps, np.nan)
         self.cpu_idle = np.full(steps, np.nan)
-        self._cpu_mark: CpuTimes | None = None  # the CPU times when the current step began
+        self._cpu_mark: CpuTimes | None = None  # the CPU times when step _cpu_step began
+        self._cpu_step = -1
         self.received: dict[int, float] = {}  # robot -> when its report of this step came
         self.late_reports = 0
         # Each robot's last plan (N, 2) and the step it was made for: its tail when silent.
@@ -195,22 +196,27 @@ class World:
                 self._apply(k, deadline)
                 telemetry.put(encode_telemetry(self.telemetry(k)))
             final = self.scenario.step_count
+            if self.mode == "realtime":  # the last step, too, lasts until its tick
+                self._idle_until(t0 + final * dt_s, step=final)
             self._step_begins(final)
             for j in robots:
                 state_pubs[j].put(encode_state(final, j, self.states[final, j], self.roster))
             self.running = False
             self._wait_leave()
         finally:
+            if self._cpu_step == self.done - 1:  # stopped after applying a step: close it now
+                self._step_begins(self.done)
             token.undeclare()
             for entity in (*subscribers, queryable, presence, *state_pubs, telemetry):
                 entity.undeclare()
 
     def _step_begins(self, k: int) -> None:
-        """Step k begins (k = K: the run ends): step k - 1's CPU shares, from its beginning."""
+        """Step k begins (k = K: the run ends; or the run stopped after applying step k - 1):
+        step k - 1's CPU shares, from its beginning to now."""
         now = read_cpu_times()
-        if k > 0:
+        if k > 0 and self._cpu_step == k - 1:
             self.cpu_stolen[k - 1], self.cpu_idle[k - 1] = cpu_shares(self._cpu_mark, now)
-        self._cpu_mark = now
+        self._cpu_mark, self._cpu_step = now, k
 
     def telemetry(self, k: int) -> StepTelemetry:
         per_step = self.per_step
