@@ -426,9 +426,11 @@ DRIVER = textwrap.dedent(
     from world.record import RunRecord
     from world.telemetry import telemetry_from_record
 
-    # A control loop as the logger sees it: a step every 30 ms (the steps of a short record).
+    # A control loop as the logger sees it: a step every 30 ms (the steps of a short record),
+    # for up to 60 s, so that the signal finds the loop running however late the test reads
+    # its output (a 3 s loop once ended before the test had read step 5).
     record = RunRecord.load(sys.argv[2])
-    scenario = tiny_scenario(duration_s=20.0)
+    scenario = tiny_scenario(duration_s=400.0)
     with LoggerProcess(scenario, VizOptions(save=Path(sys.argv[1]))) as viz:
         try:
             for k in range(scenario.step_count):
