@@ -106,8 +106,8 @@ def main(argv: list[str] | None = None) -> int:
     results.update({f"best_message_{k}": v for k, v in best_message_us(scenario).items()})
     results.update({f"inprocess_{k}": v for k, v in inprocess_run(scenario).items()})
     # What the hypervisor took meanwhile, beside the figures (left out where not measured).
-    after = read_cpu_times()
-    results.update(interval_shares_percent(before, after))
+    host_cpu = interval_shares_percent(before, read_cpu_times())
+    results.update(host_cpu)
     if args.json:
         print(json.dumps(results, indent=2))
     else:
@@ -123,7 +123,7 @@ def main(argv: list[str] | None = None) -> int:
             f"({results['inprocess_real_time_factor']:.1f}x real time, "
             f"{results['inprocess_us_per_robot_generation_batched']:.0f} us per robot-generation)"
         )
-        print(f"host CPU: {describe_shares(interval_shares_percent(before, after))}")
+        print(f"host CPU: {describe_shares(host_cpu)}")
     return 0
 
 
