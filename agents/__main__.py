@@ -56,6 +56,12 @@ def build_parser() -> argparse.ArgumentParser:
         "more than this many generations behind, and uses each one's newest (default: 3)",
     )
     parser.add_argument(
+        "--no-refine",
+        action="store_true",
+        help="realtime: report at the safe stop and end the step there (default: go on "
+        "refining and send a final report that replaces it if in by the tick)",
+    )
+    parser.add_argument(
         "--rejoin", action="store_true", help="a restart: do not wait for dead neighbours"
     )
     add_session_arguments(parser, listen_default=None, peer_default=DEFAULT_ENDPOINT)
@@ -90,6 +96,7 @@ def main(argv: list[str] | None = None) -> int:
         max_lag=args.max_lag,
         world_grace_s=2 * args.lease + 1.0,  # the world's token may blink while a link heals
         rejoin=args.rejoin,
+        refine=not args.no_refine,
     )
     stop = StopFlag().install()
     return run_agent(

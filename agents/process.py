@@ -24,7 +24,14 @@ import numpy as np
 import zenoh
 
 from agents.ccpso import StepResult
-from agents.controller import Exchange, StepTiming, robot_rng, solve_control_step, solve_step
+from agents.controller import (
+    Exchange,
+    StepSearch,
+    StepTiming,
+    robot_rng,
+    solve_control_step,
+    solve_step,
+)
 from agents.problem import step_problem
 from world.plant import aged_plan
 from world.runtime import (
@@ -72,6 +79,9 @@ DEFAULT_ROUND_BUDGET_S = 0.01
 # 6 and 12 did no better (README, Decisions).
 DEFAULT_MAX_LAG = 3
 GENERATION_SAFETY = 1.5
+# Realtime refinement (after the report at the safe stop): the final report should be at the
+# world by its tick; one that is not is ignored (the first one was applied).
+REFINE_MARGIN_S = 0.005
 FINISH_WINDOW = 5  # steps over which the time to finish a step is remembered
 REJOIN_WAIT_S = 1.0
 # Agents run below the world and the router (nice 0), which keep the clock and carry the
@@ -105,7 +115,10 @@ class AgentOptions:
     step is older than l - max_lag, and uses each one's newest (None: DEFAULT_MAX_LAG in
     realtime; lockstep rounds always wait for number l itself, so runs are reproducible);
     world_grace_s: how long the world's token may be gone (a link lost and coming back)
-    before this agent gives up; rejoin: a restarted agent, whose neighbours may be dead.
+    before this agent gives up; rejoin: a restarted agent, whose neighbours may be dead;
+    refine: realtime CCPSO, after the report at the safe stop go on with the step's
+    generations while the tick is ahead, without waiting in rounds, and send a final report
+    that replaces the first if it is in by the tick.
     """
 
     mode: str = "lockstep"
@@ -114,6 +127,7 @@ class AgentOptions:
     max_lag: int | None = None
     world_grace_s: float = 3.0
     rejoin: bool = False
+    refine: bool = True
 
 
 class Mailbox:
@@ -158,6 +172,7 @@ class Mailbox:
         self.newest: dict[int, tuple[int, int, np.ndarray]] = {}  # i -> (k, l, plan), k <= step
         self.next_bests: list[tuple[int, int, np.ndarray]] = []  # (l, i, plan) of step + 1
         self.stale = 0  # neighbour bests used older than a round asked for, this step
+        self.refining = False  # after the step's first report: rounds do not wait
         self.deadline: float | None = None
         self.world_gone_at: float | None = None
 
@@ -251,6 +266,8 @@ class Mailbox:
                 until = time.perf_counter() + budget_s
             if self.deadline is not None:
                 until = self.deadline if until is None else min(until, self.deadline)
+            if self.refining:  # the step's rounds are over: take what has come
+                until = time.perf_counter()
             if max_lag is None:
                 self.wait_for(
                     lambda: all((number, i) in self.bests for i in self.participants()), until
@@ -589,7 +606,9 @@ def _steps(
     previous = np.zeros((1, horizon, 2))
     previous_step = -1
     rngs = [robot_rng(scenario.run.seed, robot)]
-    clock = GenerationClock() if mailbox.options.mode == "realtime" else None
+    options = mailbox.options
+    clock = GenerationClock() if options.mode == "realtime" else None
+    refine = clock is not None and options.refine
     while True:
         own = mailbox.begin_step()
         k = own.k
@@ -610,32 +629,58 @@ def _steps(
 
             timing = StepTiming()
             exchange = mailbox.exchange(publish)
+            stop_early = None
             if clock is not None:
-                clock.begin(mailbox.deadline)
-                exchange = clock.timed(exchange)
-            result = solve_control_step(
-                scenario,
-                problem,
-                previous,
-                rngs,
-                exchange,
-                stop_early=None if clock is None else clock.stop_early,
-                timing=timing,
-            )
+                clock.begin(mailbox.deadline, tick=mailbox.deadline + options.margin_s)
+                exchange, stop_early = clock.timed(exchange), clock.stop_early
+            search = None
+            if scenario.mpc.optimizer == "ccpso":  # one search, which may go on after the report
+                search = StepSearch(scenario, problem, previous, rngs, exchange, timing)
+                search.run(stop_early)
+                result = search.result()
+            else:
+                result = solve_control_step(
+                    scenario, problem, previous, rngs, exchange, timing=timing
+                )
         except ResyncError:
             log.warning("step %d abandoned: the world is at a later step", k)
             continue
         previous, previous_step = result.plan, k
         # Met: the report leaves before the world's tick (the deadline is margin_s ahead of it).
-        met = (
-            mailbox.deadline is None
-            or time.perf_counter() <= mailbox.deadline + mailbox.options.margin_s
+        met = mailbox.deadline is None or time.perf_counter() <= mailbox.deadline + options.margin_s
+        go_on = refine and search is not None and not search.complete and clock.can_refine()
+        report = _report(
+            k, robot, result, timing, mailbox, best_pub, deadline_met=met, final=not go_on
         )
-        report = _report(k, robot, result, timing, mailbox, best_pub, deadline_met=met)
         report_pub.put(encode_report(report))
         if clock is not None:
             clock.reported()
+        if go_on:
+            refined = _refine(search, clock, mailbox)
+            if refined is not None:
+                previous = refined.plan
+                report = _report(k, robot, refined, timing, mailbox, best_pub, deadline_met=met)
+                report_pub.put(encode_report(report))
         mailbox.next_step()
+
+
+def _refine(search: StepSearch, clock: GenerationClock, mailbox: Mailbox) -> StepResult | None:
+    """Go on with a step already reported until its generations are done or the tick is too
+    near: the refined answer, or None if the world's next step came first.
+
+    At the agent's own priority. With the main thread at SCHED_IDLE for this phase, four
+    50-robot runs lost 3, 5, 11 and 1 inputs, two at the same priority none (and reached more
+    generations): a starved thread that holds the GIL also holds up the agent's callbacks
+    (README, Decisions)."""
+    mailbox.refining = True
+    clock.resume()
+    try:
+        search.run(clock.stop_refining)
+    except ResyncError:
+        return None
+    finally:
+        mailbox.refining = False
+    return search.result()
 
 
 class GenerationClock:
@@ -646,14 +691,17 @@ class GenerationClock:
 
     def __init__(self, finish_s: float = 0.0) -> None:
         self.deadline: float | None = None
+        self.tick: float | None = None
         self.finish_s = finish_s
         self._finishes: list[float] = []
         self.last = 0.0
         self.slowest_s = 0.0
         self.stopped_at: float | None = None
 
-    def begin(self, deadline: float | None) -> None:
+    def begin(self, deadline: float | None, *, tick: float | None = None) -> None:
+        """A step begins: its deadline, and the world's tick that ends it."""
         self.deadline = deadline
+        self.tick = tick
         self.last = time.perf_counter()
         self.slowest_s = 0.0
         self.stopped_at = None
@@ -677,6 +725,20 @@ class GenerationClock:
             self.stopped_at = now
             return True
         return False
+
+    def can_refine(self) -> bool:
+        """Time for one more generation, and a final report, before the tick."""
+        return not self.stop_refining(0)
+
+    def resume(self) -> None:
+        """Refinement begins: the first generation's time counts from now, not from the stop."""
+        self.last = time.perf_counter()
+
+    def stop_refining(self, generation: int) -> bool:
+        if self.tick is None:
+            return True
+        spare_s = GENERATION_SAFETY * self.slowest_s + self.finish_s + REFINE_MARGIN_S
+        return time.perf_counter() + spare_s > self.tick
 
     def reported(self) -> None:
         """The step's report is sent: learn how long finishing took (last FINISH_WINDOW)."""
@@ -711,6 +773,7 @@ def _report(
     best_pub: FaultyPublisher,
     *,
     deadline_met: bool,
+    final: bool = True,
 ) -> StepReport:
     return StepReport(
         k=k,
@@ -729,4 +792,5 @@ def _report(
         stale_bests=mailbox.stale,
         injected_drops=best_pub.drops,
         injected_delays=best_pub.delays,
+        final=final,
     )

@@ -2,9 +2,11 @@
 
     python -m scripts.bench_realtime --duration 6 --counts 10 20 50
     python -m scripts.bench_realtime --lease 1.0      # how fast a frozen agent is noticed
+    python -m scripts.bench_realtime --no-refine      # agents end each step at their report
 
 For each robot count it launches `scripts.launch --mode realtime --robots N` and reads the
-record: the deadline hit rate, the generations completed per robot-step, the inputs missing,
+record: the deadline hit rate, the generations completed per robot-step (and the share of
+robot-steps whose applied plan is a refinement sent after the first report), the inputs missing,
 e(t) at the start and at the end, and how much of the machine's CPU time the hypervisor took
 (steal: on a virtual machine it decides whether a count holds in a given minute). The largest
 count that meets every deadline with the full L generations is searched upwards from 1. A run
@@ -40,7 +42,14 @@ from world.spawn import child_environment
 from world.wire import WireError
 
 
-def run(robots: int, duration_s: float, timeout_s: float, router: str | None) -> dict[str, Any]:
+def run(
+    robots: int,
+    duration_s: float,
+    timeout_s: float,
+    router: str | None,
+    *,
+    refine: bool = True,
+) -> dict[str, Any]:
     """One realtime run of the default `robots`-robot scenario; its figures, or why it failed."""
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "run.npz"
@@ -48,6 +57,8 @@ def run(robots: int, duration_s: float, timeout_s: float, router: str | None) ->
         argv += ["--robots", str(robots), "--duration", f"{duration_s:g}", "--out", str(out)]
         if router is not None:
             argv += ["--router", router]
+        if not refine:
+            argv.append("--no-refine")
         env = child_environment()
         start = time.perf_counter()
         try:
@@ -74,6 +85,7 @@ def run(robots: int, duration_s: float, timeout_s: float, router: str | None) ->
         "generations_mean": round(float(gens.mean()), 1) if gens.size else 0.0,
         "generations_min": int(gens.min()) if gens.size else 0,
         "full_generations_fraction": round(float((gens >= full).mean()), 3) if gens.size else 0.0,
+        "refined_fraction": round(float(record.refined.mean()), 3),
         "error_start": round(float(record.error[0]), 3),
         "error_end": round(float(record.error[-1]), 3),
         "tick_late_max_ms": round(1000 * float(record.tick_late_s.max(initial=0.0)), 1),
@@ -171,6 +183,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--lease", type=float, metavar="S", help="measure a frozen agent's detection instead"
     )
+    parser.add_argument(
+        "--no-refine", action="store_true", help="agents end each step at their report"
+    )
     args = parser.parse_args(argv)
     check_arguments(args)
     if args.lease is not None:
@@ -178,7 +193,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     largest = 0
     for robots in range(1, args.search_max + 1):
-        result = run(robots, args.duration, args.timeout, args.router)
+        result = run(robots, args.duration, args.timeout, args.router, refine=not args.no_refine)
         print(json.dumps(result), flush=True)
         if not meets_full_rate(result):
             break
@@ -186,7 +201,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.search_max:
         print(json.dumps({"largest_count_full_generations_every_deadline": largest}), flush=True)
     for robots in args.counts:
-        print(json.dumps(run(robots, args.duration, args.timeout, args.router)), flush=True)
+        result = run(robots, args.duration, args.timeout, args.router, refine=not args.no_refine)
+        print(json.dumps(result), flush=True)
     return 0
 
 

@@ -139,6 +139,12 @@ def build_parser() -> argparse.ArgumentParser:
         "waits for it (see python -m agents --help)",
     )
     group.add_argument(
+        "--no-refine",
+        action="store_true",
+        help="realtime: agents end each step at their report (default: they go on refining "
+        "until just before the tick; see python -m agents --help)",
+    )
+    group.add_argument(
         "--restart",
         action="store_true",
         help="restart an agent that dies; it rejoins at the world's current step",
@@ -231,6 +237,8 @@ def realtime_summary(record: RunRecord) -> str:
         f"inputs missing {int(record.input_missing.sum())}",
         f"generations   mean {gens.mean() if gens.size else 0:.1f}, "
         f"min {gens.min() if gens.size else 0} per robot-step",
+        f"refined       {100 * record.refined.mean():.1f} % of robot-steps applied a "
+        "refinement sent after the first report",
         f"stale bests   {int(record.stale_bests.sum())}, world tick late max "
         f"{1000 * float(record.tick_late_s.max(initial=0.0)):.1f} ms",
         _slack_line(record.input_slack_s),
@@ -276,6 +284,8 @@ def main(argv: list[str] | None = None) -> int:
         agent_timing += ["--round-budget", f"{args.round_budget:g}"]
     if args.max_lag is not None:
         agent_timing += ["--max-lag", str(args.max_lag)]
+    if args.no_refine:
+        agent_timing.append("--no-refine")
     return run_distributed(
         scenario,
         keys,

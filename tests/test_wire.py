@@ -171,6 +171,9 @@ def test_report_round_trip_is_exact_nan_included() -> None:
         assert getattr(got, name) == getattr(sent, name)
     assert (got.generations, got.cost, got.compute_s) == (3, 0.125, 0.001)
     assert (got.deadline_met, got.stale_bests, got.dropped_messages) == (True, 0, 0)
+    assert got.final is True
+    first = decode_report(encode_report(report(final=False)), robot=1, limits=LIMITS, step=2)
+    assert first.final is False
 
 
 def test_telemetry_round_trip_keeps_values_and_dtypes() -> None:
@@ -390,6 +393,10 @@ def test_report_with_a_bool_where_a_number_goes_is_refused() -> None:
     fields = msgpack.unpackb(encode_report(report()))
     fields["repaired"] = 1
     with pytest.raises(WireError, match="repaired: must be true or false"):
+        decode_report(raw(**fields), robot=1, limits=LIMITS, step=2)
+    fields = msgpack.unpackb(encode_report(report()))
+    fields["final"] = 0
+    with pytest.raises(WireError, match="final: must be true or false"):
         decode_report(raw(**fields), robot=1, limits=LIMITS, step=2)
 
 

@@ -4,11 +4,13 @@ Each step the world publishes every robot's state at t_k with the step's roster 
 whose `ready` token it holds), collects the roster's reports, advances the plant by dt and
 publishes the step's telemetry. lockstep: it waits until every roster robot that is still alive
 has reported. realtime: step k's states go out at t0 + k dt on the wall clock and its reports
-must arrive before t0 + (k + 1) dt. A robot without a report (dead, frozen, late, or outside the
-roster) follows the tail of its last plan, then stands still (v = omega = 0). The record is
-built from the same arrays as the in-process loop's, so a lockstep run without faults is the
-same record whatever the transport. After the last step the world publishes the states at t_K
-(the agents' signal to leave) and waits briefly for them to go.
+must arrive before t0 + (k + 1) dt; an agent that reports at its safe stop and goes on refining
+marks that report not final, and its final one, if in by then, replaces it. A robot without a
+report (dead, frozen, late, or outside the roster) follows the tail of its last plan, then
+stands still (v = omega = 0). The record is built from the same arrays as the in-process
+loop's, so a lockstep run without faults is the same record whatever the transport. After the
+last step the world publishes the states at t_K (the agents' signal to leave) and waits briefly
+for them to go.
 """
 
 from __future__ import annotations
@@ -67,8 +69,11 @@ def tail_input(plan: np.ndarray, age: int) -> tuple[np.ndarray, np.ndarray]:
     return shifted[0].copy(), shifted
 
 
-def store_report(per_step: dict[str, np.ndarray], report: StepReport) -> None:
+def store_report(per_step: dict[str, np.ndarray], report: StepReport, *, refined: bool) -> None:
+    """refined: the report replaced one of the same step that was not final, with more
+    generations."""
     k, j = report.k, report.robot
+    per_step["refined"][k, j] = refined
     per_step["repaired"][k, j] = report.repaired
     per_step["generations"][k, j] = report.generations
     per_step["terminal_residual"][k, j] = report.terminal_residual
@@ -117,8 +122,13 @@ class World:
         self.cpu_idle = np.full(steps, np.nan)
         self._cpu_mark: CpuTimes | None = None  # the CPU times when step _cpu_step began
         self._cpu_step = -1
-        self.received: dict[int, float] = {}  # robot -> when its report of this step came
+        self.received: dict[int, float] = {}  # robot -> when its first report of this step came
+        self.refined: set[int] = set()  # robots whose report of this step replaced one
         self.late_reports = 0
+        # Robots whose applied report of the last step was not final: a final one still to come
+        # is late, but their input was not.
+        self.unfinished: set[int] = set()
+        self.late_refinements = 0
         # Each robot's last plan (N, 2) and the step it was made for: its tail when silent.
         self.last_plan = np.zeros((robots, scenario.mpc.horizon_steps, 2))
         self.last_step = np.full(robots, -1, dtype=np.int64)
@@ -261,13 +271,17 @@ class World:
 
     def _collect(self, k: int, deadline: float | None) -> None:
         """Step k's reports: from every roster robot still alive (lockstep), or those in by
-        the deadline (realtime)."""
-        self.reports, self.received = {}, {}
+        the deadline (realtime); a robot whose report is not final is waited for until its
+        final one or the deadline."""
+        self.reports, self.received, self.refined = {}, {}, set()
+        reports = self.reports
         while True:
             waiting = [
                 j
                 for j in range(self.scenario.robot_count)
-                if self.roster[j] and j in self.presence.alive and j not in self.reports
+                if self.roster[j]
+                and j in self.presence.alive
+                and (j not in reports or not reports[j].final)
             ]
             if not waiting:
                 return
@@ -278,6 +292,7 @@ class World:
 
     def _apply(self, k: int, deadline: float | None) -> None:
         per_step = self.per_step
+        self.unfinished = {j for j, report in self.reports.items() if not report.final}
         for j in range(self.scenario.robot_count):
             report = self.reports.get(j)
             if report is None:  # silent: the tail of its last plan, then a stop
@@ -292,7 +307,7 @@ class World:
             self.plans[k, j] = report.plan
             if deadline is not None:
                 self.input_slack_s[k, j] = deadline - self.received[j]
-            store_report(per_step, report)
+            store_report(per_step, report, refined=j in self.refined)
             self.agent_drops[j] = report.dropped_messages
             self.injected[:, j] = (report.injected_drops, report.injected_delays)
             self.last_plan[j] = report.plan
@@ -321,15 +336,23 @@ class World:
         source = self.keys.report(robot)
         try:
             report = decode_report(value, robot=robot, limits=self.limits, step=step)
-            if robot in self.reports:
+            earlier = self.reports.get(robot)
+            if earlier is not None and earlier.final:
                 raise WireError(f"a second report for step {step}")
         except WireError as exc:
             if self.running and isinstance(exc, StaleStepError):
-                self.late_reports += 1  # after its deadline, or from a robot that froze
+                if robot in self.unfinished:  # its refinement came after the tick
+                    self.unfinished.discard(robot)
+                    self.late_refinements += 1
+                else:
+                    self.late_reports += 1  # after its deadline, or from a robot that froze
             self.drops.drop(source, exc)
             return
         self.reports[robot] = report
-        self.received[robot] = received_s
+        if earlier is None:  # the input slack is the first report's: the one that is safe
+            self.received[robot] = received_s
+        elif report.generations > earlier.generations:
+            self.refined.add(robot)
 
 
 def run_world(
@@ -367,6 +390,11 @@ def run_world(
         world.record().save(out)
     if world.late_reports:
         log.warning("%d reports came after their step was applied (ignored)", world.late_reports)
+    if world.late_refinements:
+        log.info(
+            "%d refined reports came after their step's tick (its first report was applied)",
+            world.late_refinements,
+        )
     missing = int(world.per_step["input_missing"][: world.done].sum())
     if missing:
         log.warning("%d robot-steps without a report followed their plan's tail", missing)

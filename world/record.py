@@ -28,6 +28,9 @@ class RunRecord:
     stale_bests: (K, M) neighbour bests used older than a round asked for (its own number in
     lockstep, at most max_lag fewer in realtime);
     input_missing: (K, M) bool, the world applied the plan's tail (or a stop) instead;
+    refined: (K, M) bool, the applied plan is a realtime agent's refinement: its final report,
+    in by the tick, replaced its first (not final) one with more generations (False in
+    lockstep and in older records);
     dropped_messages: () bad or stale payloads dropped; injected_drops, injected_delays: (M,)
     best messages each robot's fault injection dropped or delayed (scenario [faults]); tick_late_s:
     (K,) how late the world published step k's states against its wall-clock schedule
@@ -58,6 +61,7 @@ class RunRecord:
     deadline_met: np.ndarray
     stale_bests: np.ndarray
     input_missing: np.ndarray
+    refined: np.ndarray
     dropped_messages: np.ndarray
     injected_drops: np.ndarray
     injected_delays: np.ndarray
@@ -93,6 +97,7 @@ class RunRecord:
         values.setdefault("input_slack_s", np.full(values["inputs"].shape[:2], np.nan))
         values.setdefault("cpu_stolen", np.full(len(values["inputs"]), np.nan))
         values.setdefault("cpu_idle", np.full(len(values["inputs"]), np.nan))
+        values.setdefault("refined", np.zeros(values["inputs"].shape[:2], dtype=bool))
         values["scenario"] = str(values["scenario"])
         try:
             return cls(**values)
@@ -145,6 +150,7 @@ def per_step_arrays(steps: int, robots: int, generations: int) -> dict[str, np.n
         "deadline_met": np.ones((steps, robots), dtype=bool),
         "stale_bests": np.zeros((steps, robots), dtype=np.int64),
         "input_missing": np.zeros((steps, robots), dtype=bool),
+        "refined": np.zeros((steps, robots), dtype=bool),
     }
 
 

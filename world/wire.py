@@ -264,7 +264,8 @@ class StepReport:
     input: (2,) [v_mps, omega_radps] to apply over [t_k, t_k + dt); plan: (N, 2) final plan;
     cost_history: (H,) global-best cost per generation (NaN past the last); compute_s: wall time
     of the step's optimisation; dropped_messages: bad or stale payloads this agent has dropped
-    so far.
+    so far; final: False for a realtime agent's report at its safe stop when it goes on
+    refining: a later report of the same step, in by the tick, replaces it (the final one).
     """
 
     k: int
@@ -283,6 +284,7 @@ class StepReport:
     dropped_messages: int = 0
     injected_drops: int = 0
     injected_delays: int = 0
+    final: bool = True
 
 
 def encode_state(
@@ -455,6 +457,7 @@ _REPORT_FIELDS = (
     "dropped_messages",
     "injected_drops",
     "injected_delays",
+    "final",
 )
 
 
@@ -478,6 +481,7 @@ def encode_report(report: StepReport) -> bytes:
             "dropped_messages": int(report.dropped_messages),
             "injected_drops": int(report.injected_drops),
             "injected_delays": int(report.injected_delays),
+            "final": bool(report.final),
         }
     )
 
@@ -511,6 +515,7 @@ def decode_report(payload: Payload, *, robot: int, limits: Limits, step: int) ->
         dropped_messages=_int(msg, "dropped_messages", 0, 1 << 62),
         injected_drops=_int(msg, "injected_drops", 0, 1 << 62),
         injected_delays=_int(msg, "injected_delays", 0, 1 << 62),
+        final=_bool(msg, "final"),
     )
 
 

@@ -1,0 +1,225 @@
+"""Realtime refinement: an agent reports at its safe stop, goes on with the same search while
+the tick is ahead, and sends a final report that the world applies in place of the first.
+
+The search split in two is the search run through; the world keeps a robot's first report
+until its final one, refuses a second final one, and tells a late refinement from a late input;
+refining rounds never wait; a realtime run with a short first phase refines most of its steps.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from agents.controller import StepSearch, robot_rng, solve_step
+from agents.inprocess import batch_exchange, run_inprocess
+from agents.problem import step_problem
+from agents.process import AgentOptions
+from tests.test_closed_loop import small_scenario
+from tests.test_distributed import group_gone
+from tests.test_realtime import (
+    BUDGET_S,
+    complete,
+    deliver,
+    launch,
+    mailbox_with_neighbours,
+    timed_round,
+)
+from world.process import World
+from world.record import RunRecord
+from world.runtime import StopFlag
+from world.scenario import default_scenario
+from world.wire import KeySpace, StepReport, encode_report, new_run_id
+
+
+def search_of(scenario, robots):
+    problem = step_problem(scenario, 0, np.array(scenario.initial), robots)
+    previous = np.zeros((len(robots), scenario.mpc.horizon_steps, 2))
+    rngs = [robot_rng(scenario.run.seed, j) for j in robots]
+    exchange = batch_exchange(*scenario.neighbor_table())
+    return problem, previous, rngs, exchange
+
+
+def test_a_search_stopped_and_resumed_is_the_search_run_through() -> None:
+    """Stopping at generation 6, asking for the answer, then going on gives the same bits as
+    one uninterrupted solve_step; the answer taken at the stop is not changed by going on."""
+    scenario = small_scenario(robots=3)
+    robots = (0, 1, 2)
+    whole = solve_step(scenario, *search_of(scenario, robots))
+    search = StepSearch(scenario, *search_of(scenario, robots))
+    search.run(lambda generation: generation > 6)
+    first = search.result()
+    first_plan = first.plan.copy()
+    assert search.generations == 6 and not search.complete
+    assert np.isnan(first.cost_history[:, 6:]).all()
+    search.run()
+    final = search.result()
+    assert search.complete and (final.generations == scenario.ccpso.generations).all()
+    for name in ("plan", "cost", "terminal_residual", "opening_residual", "cost_history"):
+        np.testing.assert_array_equal(getattr(final, name), getattr(whole, name), name)
+    np.testing.assert_array_equal(first.plan, first_plan)
+    assert np.isnan(first.cost_history[:, 6:]).all()
+
+
+def test_a_refining_round_never_waits_and_counts_what_it_lacks_as_stale() -> None:
+    options = AgentOptions(mode="realtime", round_budget_s=BUDGET_S, max_lag=2)
+    mailbox = mailbox_with_neighbours(options)
+    deliver(mailbox, 1, 0)
+    deliver(mailbox, 4, 0)
+    mailbox.refining = True
+    took_s, speeds = timed_round(mailbox, 9)  # wants 7: neither neighbour has it
+    assert took_s < BUDGET_S / 2
+    assert speeds.tolist() == [0.0, 0.0] and mailbox.stale == 2
+
+
+ROBOTS = 3
+
+
+def world_of() -> World:
+    world = World(default_scenario(ROBOTS), KeySpace(new_run_id()), StopFlag(), mode="realtime")
+    world.running = True
+    return world
+
+
+def report(k: int, robot: int, generations: int, *, final: bool, v: float = 0.1) -> StepReport:
+    horizon = default_scenario(ROBOTS).mpc.horizon_steps
+    plan = np.zeros((horizon, 2))
+    plan[:, 0] = v
+    history = np.full(default_scenario(ROBOTS).ccpso.generations, np.nan)
+    history[:generations] = 1.0
+    return StepReport(
+        k=k,
+        robot=robot,
+        input=plan[0],
+        plan=plan,
+        repaired=True,
+        terminal_residual=0.0,
+        opening_residual=0.0,
+        generations=generations,
+        cost=1.0,
+        cost_history=history,
+        compute_s=0.01,
+        final=final,
+    )
+
+
+def arrive(world: World, sent: StepReport, at_s: float, *, step: int) -> None:
+    world._handle(("data", sent.robot, (encode_report(sent), at_s)), step=step)
+
+
+def test_the_world_applies_the_final_report_in_place_of_the_first() -> None:
+    world = world_of()
+    world.reports, world.received, world.refined = {}, {}, set()
+    tick = time.perf_counter()
+    arrive(world, report(0, 0, 20, final=False, v=0.1), tick + 0.10, step=0)
+    arrive(world, report(0, 0, 35, final=True, v=0.2), tick + 0.19, step=0)
+    arrive(world, report(0, 1, 100, final=True), tick + 0.12, step=0)
+    arrive(world, report(0, 2, 15, final=False, v=0.3), tick + 0.11, step=0)
+    arrive(world, report(0, 2, 15, final=True, v=0.3), tick + 0.18, step=0)  # nothing gained
+    arrive(world, report(0, 1, 100, final=True), tick + 0.13, step=0)  # a second final one
+    assert world.drops.bad == 1
+    world._apply(0, tick + 0.2)
+    per_step = world.per_step
+    assert world.inputs[0, :, 0].tolist() == pytest.approx([0.2, 0.1, 0.3])
+    assert per_step["generations"][0].tolist() == [35, 100, 15]
+    assert per_step["refined"][0].tolist() == [True, False, False]
+    # The input slack is the first report's: the one that was safe.
+    assert world.input_slack_s[0].tolist() == pytest.approx([0.10, 0.08, 0.09])
+    assert world.unfinished == set()
+
+
+def test_a_refinement_after_the_tick_is_ignored_and_not_counted_as_a_late_input() -> None:
+    world = world_of()
+    world.reports, world.received, world.refined = {}, {}, set()
+    tick = time.perf_counter()
+    arrive(world, report(0, 0, 20, final=False), tick + 0.10, step=0)
+    for robot in (1, 2):
+        arrive(world, report(0, robot, 100, final=True), tick + 0.10, step=0)
+    world._apply(0, tick + 0.2)
+    assert world.unfinished == {0}
+    arrive(world, report(0, 0, 40, final=True), tick + 0.21, step=1)  # its refinement, late
+    arrive(world, report(0, 1, 100, final=True), tick + 0.21, step=1)  # late, and not one
+    assert (world.late_refinements, world.late_reports) == (1, 1)
+    assert world.per_step["generations"][0, 0] == 20 and not world.per_step["refined"][0, 0]
+
+
+def test_a_world_waits_for_the_final_report_of_a_robot_that_refines() -> None:
+    """_collect returns once every roster robot's report is final, not at the first ones, and
+    at the deadline when a final one does not come."""
+    world = world_of()
+    world.presence.alive.update(range(ROBOTS))
+    for finals in (range(ROBOTS), range(ROBOTS - 1)):
+        for robot in range(ROBOTS):
+            queue(world, report(0, robot, 9, final=False))
+        for robot in finals:
+            queue(world, report(0, robot, 30, final=True))
+        start = time.perf_counter()
+        world._collect(0, start + 0.5)
+        took_s = time.perf_counter() - start
+        if len(finals) == ROBOTS:
+            assert took_s < 0.25 and all(sent.final for sent in world.reports.values())
+        else:
+            assert took_s >= 0.5 and not world.reports[ROBOTS - 1].final
+
+
+def queue(world: World, sent: StepReport) -> None:
+    world.inbox.on_timed_sample(sent.robot)(_Sample(encode_report(sent)))
+
+
+@dataclasses.dataclass
+class _Sample:
+    payload: bytes
+
+
+REFINE_RT = """
+[run]
+seed = 7
+duration_s = 3.0
+[robots]
+initial = [[-0.5, -1.0, 0.0], [0.0, -1.0, 1.5707963267948966], [0.5, -1.0, 1.5707963267948966]]
+leaders = [0]
+"""
+
+
+def test_a_realtime_run_with_a_short_first_phase_refines_its_steps(tmp_path: Path) -> None:
+    """A margin that leaves the agents 10 ms of each 200 ms step before their report (the
+    paper's 50 particles and 100 generations take longer): with refinement they go on with
+    the step's generations after it, without they stop there; every input in time."""
+    scenario = tmp_path / "refine.toml"
+    scenario.write_text(REFINE_RT)
+    means = {}
+    for variant in ((), ("--no-refine",)):
+        proc, stderr, out = launch(
+            tmp_path, "--scenario", str(scenario), "--margin", "0.19", *variant
+        )
+        code = proc.wait(timeout=90)
+        stderr.thread.join(timeout=5)
+        assert code == 0, stderr.text[-3000:]
+        assert group_gone(proc.pid)
+        record = RunRecord.load(out)
+        complete(record, 15)
+        assert not record.input_missing.any() and record.deadline_met.all()
+        means[variant] = float(record.generations.mean())
+        if variant:
+            assert not record.refined.any()
+        else:
+            assert record.refined.mean() >= 0.5, record.refined
+    print(f"generations per robot-step, refined and not: {means}")
+    assert means[()] > means[("--no-refine",)] + 10, means
+
+
+def test_records_say_which_plans_were_refined_and_older_records_load_without(
+    tmp_path: Path,
+) -> None:
+    record = run_inprocess(small_scenario(robots=3, duration_s=0.4))
+    assert record.refined.shape == (2, 3) and not record.refined.any()
+    older = {f.name: getattr(record, f.name) for f in dataclasses.fields(record)}
+    del older["refined"]
+    np.savez(tmp_path / "older.npz", **older)
+    loaded = RunRecord.load(tmp_path / "older.npz")
+    assert loaded.refined.shape == (2, 3) and loaded.refined.dtype == bool
+    assert not loaded.refined.any()
