@@ -727,8 +727,12 @@ class GenerationClock:
         return False
 
     def can_refine(self) -> bool:
-        """Time for one more generation, and a final report, before the tick."""
-        return not self.stop_refining(0)
+        """Time for one more generation, and a final report, before the tick, in a step after
+        the agent's first. In its first step no finish has been timed yet, for it or for the
+        others, and the world's states go out one by one. 50-robot runs that refined there too
+        lost inputs at step 0 in 2 of 27 runs (2 and 16 of them), 8 runs without none
+        (README, Decisions)."""
+        return bool(self._finishes) and not self.stop_refining(0)
 
     def resume(self) -> None:
         """Refinement begins: the first generation's time counts from now, not from the stop."""

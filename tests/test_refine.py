@@ -18,7 +18,7 @@ import pytest
 from agents.controller import StepSearch, robot_rng, solve_step
 from agents.inprocess import batch_exchange, run_inprocess
 from agents.problem import step_problem
-from agents.process import AgentOptions
+from agents.process import REFINE_MARGIN_S, AgentOptions, GenerationClock
 from tests.test_closed_loop import small_scenario
 from tests.test_distributed import group_gone
 from tests.test_realtime import (
@@ -223,3 +223,21 @@ def test_records_say_which_plans_were_refined_and_older_records_load_without(
     loaded = RunRecord.load(tmp_path / "older.npz")
     assert loaded.refined.shape == (2, 3) and loaded.refined.dtype == bool
     assert not loaded.refined.any()
+
+
+def test_an_agent_refines_only_after_its_first_step_and_while_the_tick_is_ahead() -> None:
+    """No refinement before a finish has been timed; then only while a generation (x 1.5),
+    the finish and REFINE_MARGIN_S fit before the tick."""
+    clock = GenerationClock()
+    now = time.perf_counter()
+    clock.begin(now + 0.1, tick=now + 0.13)
+    assert not clock.can_refine()  # the first step: no finish timed
+    clock.reported()
+    clock.begin(now + 0.1, tick=now + 0.13)
+    clock.slowest_s, clock.finish_s = 0.001, 0.001
+    assert clock.can_refine()
+    clock.slowest_s = 0.1  # a generation that would end past the tick
+    assert not clock.can_refine() and clock.stop_refining(5)
+    clock.slowest_s = 0.001
+    clock.begin(now - 0.2, tick=now + REFINE_MARGIN_S / 2)  # the tick is too near
+    assert not clock.can_refine()
