@@ -6,7 +6,9 @@ its neighbours' states and their bests (nothing else), and declares `alive`; onc
 neighbours' `alive` tokens (so they hold its subscriptions and it holds theirs) it declares
 `ready`. Each step it waits for the states at t_k, runs the controller with an exchange that
 publishes its plan of number l and waits for its neighbours' plans of the same number, and sends
-its report (input and record fields) to the world.
+its report (input and record fields) to the world. In realtime, from its second step, an agent
+that stopped short of L generations goes on refining after that report and sends a final one
+(see `_refine`).
 """
 
 from __future__ import annotations
@@ -658,9 +660,10 @@ def _steps(
         if go_on:
             refined = _refine(search, clock, mailbox)
             if refined is not None:
-                previous = refined.plan
                 report = _report(k, robot, refined, timing, mailbox, best_pub, deadline_met=met)
                 report_pub.put(encode_report(report))
+                if time.perf_counter() < clock.tick:  # else the world applies the first one
+                    previous = refined.plan
         mailbox.next_step()
 
 

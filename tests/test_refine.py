@@ -68,12 +68,12 @@ def test_a_search_stopped_and_resumed_is_the_search_run_through() -> None:
 def test_a_refining_round_never_waits_and_counts_what_it_lacks_as_stale() -> None:
     options = AgentOptions(mode="realtime", round_budget_s=BUDGET_S, max_lag=2)
     mailbox = mailbox_with_neighbours(options)
-    deliver(mailbox, 1, 0)
-    deliver(mailbox, 4, 0)
+    deliver(mailbox, 1, 3)
+    deliver(mailbox, 4, 5)
     mailbox.refining = True
     took_s, speeds = timed_round(mailbox, 9)  # wants 7: neither neighbour has it
     assert took_s < BUDGET_S / 2
-    assert speeds.tolist() == [0.0, 0.0] and mailbox.stale == 2
+    assert speeds.tolist() == [0.03, 0.05] and mailbox.stale == 2  # each one's newest
 
 
 ROBOTS = 3
@@ -129,7 +129,6 @@ def test_the_world_applies_the_final_report_in_place_of_the_first() -> None:
     assert per_step["refined"][0].tolist() == [True, False, False]
     # The input slack is the first report's: the one that was safe.
     assert world.input_slack_s[0].tolist() == pytest.approx([0.10, 0.08, 0.09])
-    assert world.unfinished == set()
 
 
 def test_a_refinement_after_the_tick_is_ignored_and_not_counted_as_a_late_input() -> None:
@@ -140,11 +139,17 @@ def test_a_refinement_after_the_tick_is_ignored_and_not_counted_as_a_late_input(
     for robot in (1, 2):
         arrive(world, report(0, robot, 100, final=True), tick + 0.10, step=0)
     world._apply(0, tick + 0.2)
-    assert world.unfinished == {0}
     arrive(world, report(0, 0, 40, final=True), tick + 0.21, step=1)  # its refinement, late
     arrive(world, report(0, 1, 100, final=True), tick + 0.21, step=1)  # late, and not one
     assert (world.late_refinements, world.late_reports) == (1, 1)
     assert world.per_step["generations"][0, 0] == 20 and not world.per_step["refined"][0, 0]
+    # A robot-step late as a whole counts once, its first and its final report alike; after
+    # the run (the agents leaving), a report of any step is late.
+    arrive(world, report(0, 2, 10, final=False), tick + 0.22, step=1)
+    arrive(world, report(0, 2, 30, final=True), tick + 0.23, step=1)
+    arrive(world, report(1, 2, 30, final=True), tick + 0.43, step=world.scenario.step_count)
+    assert (world.late_refinements, world.late_reports) == (1, 3)
+    assert world.drops.bad == 0
 
 
 def test_a_world_waits_for_the_final_report_of_a_robot_that_refines() -> None:
@@ -230,14 +235,14 @@ def test_an_agent_refines_only_after_its_first_step_and_while_the_tick_is_ahead(
     the finish and REFINE_MARGIN_S fit before the tick."""
     clock = GenerationClock()
     now = time.perf_counter()
-    clock.begin(now + 0.1, tick=now + 0.13)
+    clock.begin(now + 100.0, tick=now + 100.03)
     assert not clock.can_refine()  # the first step: no finish timed
     clock.reported()
-    clock.begin(now + 0.1, tick=now + 0.13)
+    clock.begin(now + 100.0, tick=now + 100.03)
     clock.slowest_s, clock.finish_s = 0.001, 0.001
-    assert clock.can_refine()
-    clock.slowest_s = 0.1  # a generation that would end past the tick
+    assert clock.can_refine() and not clock.stop_refining(5)
+    clock.slowest_s = 100.0  # a generation that would end past the tick
     assert not clock.can_refine() and clock.stop_refining(5)
     clock.slowest_s = 0.001
-    clock.begin(now - 0.2, tick=now + REFINE_MARGIN_S / 2)  # the tick is too near
+    clock.begin(now - 0.2, tick=time.perf_counter() + REFINE_MARGIN_S / 2)  # the tick is near
     assert not clock.can_refine()

@@ -499,7 +499,7 @@ def test_stale_payloads_are_counted_and_bad_ones_logged_once_per_source(
     drops = DropCounter(logging.getLogger("drops"))
     with caplog.at_level(logging.WARNING, logger="drops"):
         for _ in range(3):
-            drops.drop("a/best", StaleStepError("stale: step 0, expected 1"))
+            drops.drop("a/best", StaleStepError("stale: step 0, expected 1", 0))
         assert not caplog.records
         drops.drop("a/best", WireError("plan: not finite"))
         drops.drop("a/best", WireError("plan: not finite"))

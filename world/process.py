@@ -124,11 +124,13 @@ class World:
         self._cpu_step = -1
         self.received: dict[int, float] = {}  # robot -> when its first report of this step came
         self.refined: set[int] = set()  # robots whose report of this step replaced one
+        # Robot-steps (j, k) with a report after their step was applied, counted once each;
+        # those whose applied report was not final had their input in time: a final one that
+        # comes later is a late refinement, not a late input.
         self.late_reports = 0
-        # Robots whose applied report of the last step was not final: a final one still to come
-        # is late, but their input was not.
-        self.unfinished: set[int] = set()
         self.late_refinements = 0
+        self._late: set[tuple[int, int]] = set()
+        self._unfinished: set[tuple[int, int]] = set()
         # Each robot's last plan (N, 2) and the step it was made for: its tail when silent.
         self.last_plan = np.zeros((robots, scenario.mpc.horizon_steps, 2))
         self.last_step = np.full(robots, -1, dtype=np.int64)
@@ -292,7 +294,9 @@ class World:
 
     def _apply(self, k: int, deadline: float | None) -> None:
         per_step = self.per_step
-        self.unfinished = {j for j, report in self.reports.items() if not report.final}
+        # A refinement comes by the next step's end or never: older entries can go.
+        self._unfinished = {late for late in self._unfinished if late[1] >= k - 1}
+        self._unfinished.update((j, k) for j, report in self.reports.items() if not report.final)
         for j in range(self.scenario.robot_count):
             report = self.reports.get(j)
             if report is None:  # silent: the tail of its last plan, then a stop
@@ -322,7 +326,7 @@ class World:
             if event is None:
                 log.warning("robots %s still present at the end", sorted(self.presence.alive))
                 return
-            self._handle(event, step=-1)
+            self._handle(event, step=self.scenario.step_count)  # all late now
 
     def _handle(self, event: Event, *, step: int) -> None:
         kind, tag, value = event
@@ -340,12 +344,8 @@ class World:
             if earlier is not None and earlier.final:
                 raise WireError(f"a second report for step {step}")
         except WireError as exc:
-            if self.running and isinstance(exc, StaleStepError):
-                if robot in self.unfinished:  # its refinement came after the tick
-                    self.unfinished.discard(robot)
-                    self.late_refinements += 1
-                else:
-                    self.late_reports += 1  # after its deadline, or from a robot that froze
+            if isinstance(exc, StaleStepError):
+                self._count_late(robot, exc.k)
             self.drops.drop(source, exc)
             return
         self.reports[robot] = report
@@ -353,6 +353,15 @@ class World:
             self.received[robot] = received_s
         elif report.generations > earlier.generations:
             self.refined.add(robot)
+
+    def _count_late(self, robot: int, k: int) -> None:
+        late = (robot, k)
+        if late in self._unfinished:  # its input came in time; its refinement after the tick
+            self._unfinished.discard(late)
+            self.late_refinements += 1
+        elif late not in self._late:  # after its deadline, or from a robot that froze
+            self._late.add(late)
+            self.late_reports += 1
 
 
 def run_world(

@@ -24,9 +24,11 @@ class RunRecord:
     the plan against the neighbours' final bests; opening_residual: (K, M) the same for the
     opening plan (the shifted previous plan, unrepaired); cost: (K, M) its cost J_j;
     cost_history: (K, M, L) global-best cost after each generation (NaN past the last one run);
-    compute_s: (K, M) wall time of each robot's optimisation; deadline_met: (K, M) bool;
+    compute_s: (K, M) wall time of each robot's optimisation (a refined plan's: from the start
+    of the step to the end of the refinement); deadline_met: (K, M) bool;
     stale_bests: (K, M) neighbour bests used older than a round asked for (its own number in
-    lockstep, at most max_lag fewer in realtime);
+    lockstep, at most max_lag fewer in realtime; a refinement's rounds, which never wait,
+    included);
     input_missing: (K, M) bool, the world applied the plan's tail (or a stop) instead;
     refined: (K, M) bool, the applied plan is a realtime agent's refinement: its final report,
     in by the tick, replaced its first (not final) one with more generations (False in
@@ -36,7 +38,8 @@ class RunRecord:
     (K,) how late the world published step k's states against its wall-clock schedule
     (realtime mode; 0 in lockstep); input_slack_s: (K, M) how long before step k's deadline
     (the next tick) robot j's report reached the world (realtime mode; NaN in lockstep and for
-    a report that did not come in time): what the agents' margin leaves; cpu_stolen,
+    a report that did not come in time; the first report when the agent refined): what the
+    agents' margin leaves; cpu_stolen,
     cpu_idle: (K,) the shares of the machine's CPU time (all cores, Linux's /proc/stat) during
     step k that the hypervisor took from this machine and that nothing used (measured by the
     world process; NaN in-process, off Linux and in older records); scenario: the resolved

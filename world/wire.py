@@ -51,7 +51,11 @@ class WireError(ValueError):
 
 
 class StaleStepError(WireError):
-    """A message of a step the receiver has already left (a late or resumed sender)."""
+    """A message of step k, which the receiver has already left (a late or resumed sender)."""
+
+    def __init__(self, message: str, k: int) -> None:
+        super().__init__(message)
+        self.k = k
 
 
 class Payload(Protocol):
@@ -751,7 +755,7 @@ def _bool(msg: dict[str, Any], key: str) -> bool:
 def _step(msg: dict[str, Any], last: int, expected: int, *, ahead: int = 0) -> int:
     k = _int(msg, "k", 0, last)
     if k < expected:
-        raise StaleStepError(f"stale: step {k}, expected {expected}")
+        raise StaleStepError(f"stale: step {k}, expected {expected}", k)
     if k > expected + ahead:
         raise WireError(f"ahead: step {k}, expected {expected}")
     return k
