@@ -74,6 +74,16 @@ def launch(tmp_path: Path, *extra: str):
     return proc, Stderr(proc), out
 
 
+def run_to_the_end(tmp_path: Path, *extra: str, timeout_s: float) -> RunRecord:
+    """A realtime launch that must exit 0 and leave no process behind; its record."""
+    proc, stderr, out = launch(tmp_path, *extra)
+    code = proc.wait(timeout=timeout_s)
+    stderr.thread.join(timeout=5)
+    assert code == 0, stderr.text[-3000:]
+    assert group_gone(proc.pid)
+    return RunRecord.load(out)
+
+
 def complete(record: RunRecord, steps: int) -> None:
     """No corrupt record: every step there, every state finite, and (on Linux) every step's
     CPU shares measured, the last one too when the run was stopped after it."""
@@ -87,12 +97,7 @@ def complete(record: RunRecord, steps: int) -> None:
 
 def test_realtime_paper_scenario_meets_its_deadlines(tmp_path: Path) -> None:
     """The paper's scenario for 20 s in real time with 5 agents: every input by its tick."""
-    proc, stderr, out = launch(tmp_path, "--duration", "20")
-    code = proc.wait(timeout=150)
-    stderr.thread.join(timeout=5)
-    assert code == 0, stderr.text[-3000:]
-    assert group_gone(proc.pid)
-    record = RunRecord.load(out)
+    record = run_to_the_end(tmp_path, "--duration", "20", timeout_s=150)
     complete(record, 100)
     hit = float(record.deadline_met.mean())
     gens = record.generations

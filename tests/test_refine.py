@@ -20,13 +20,13 @@ from agents.inprocess import batch_exchange, run_inprocess
 from agents.problem import step_problem
 from agents.process import REFINE_MARGIN_S, AgentOptions, GenerationClock
 from tests.test_closed_loop import small_scenario
-from tests.test_distributed import group_gone
 from tests.test_realtime import (
     BUDGET_S,
+    SMALL_RT,
     complete,
     deliver,
-    launch,
     mailbox_with_neighbours,
+    run_to_the_end,
     timed_round,
 )
 from world.process import World
@@ -180,32 +180,23 @@ class _Sample:
     payload: bytes
 
 
-REFINE_RT = """
-[run]
-seed = 7
-duration_s = 3.0
-[robots]
-initial = [[-0.5, -1.0, 0.0], [0.0, -1.0, 1.5707963267948966], [0.5, -1.0, 1.5707963267948966]]
-leaders = [0]
-"""
+# The small realtime scenario with the paper's optimiser (50 particles, 100 generations).
+REFINE_RT = SMALL_RT.replace("[ccpso]\nparticles = 12\ngenerations = 40\n", "").format(duration=3.0)
 
 
 def test_a_realtime_run_with_a_short_first_phase_refines_its_steps(tmp_path: Path) -> None:
     """A margin that leaves the agents 10 ms of each 200 ms step before their report (the
     paper's 50 particles and 100 generations take longer): with refinement they go on with
     the step's generations after it, without they stop there; every input in time."""
+    assert "[ccpso]" not in REFINE_RT
     scenario = tmp_path / "refine.toml"
     scenario.write_text(REFINE_RT)
     means = {}
     for variant in ((), ("--no-refine",)):
-        proc, stderr, out = launch(
-            tmp_path, "--scenario", str(scenario), "--margin", "0.19", *variant
+        margin = ("--margin", "0.19")
+        record = run_to_the_end(
+            tmp_path, "--scenario", str(scenario), *margin, *variant, timeout_s=90
         )
-        code = proc.wait(timeout=90)
-        stderr.thread.join(timeout=5)
-        assert code == 0, stderr.text[-3000:]
-        assert group_gone(proc.pid)
-        record = RunRecord.load(out)
         complete(record, 15)
         assert not record.input_missing.any() and record.deadline_met.all()
         means[variant] = float(record.generations.mean())
