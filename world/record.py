@@ -39,11 +39,10 @@ class RunRecord:
     (realtime mode; 0 in lockstep); input_slack_s: (K, M) how long before step k's deadline
     (the next tick) robot j's report reached the world (realtime mode; NaN in lockstep and for
     a report that did not come in time; the first report when the agent refined): what the
-    agents' margin leaves; cpu_stolen,
-    cpu_idle: (K,) the shares of the machine's CPU time (all cores, Linux's /proc/stat) during
-    step k that the hypervisor took from this machine and that nothing used (measured by the
-    world process; NaN in-process, off Linux and in older records); scenario: the resolved
-    scenario as JSON.
+    agents' margin leaves; cpu_stolen, cpu_idle: (K,) the shares of the machine's CPU time
+    (all cores, Linux's /proc/stat) during step k that the hypervisor took from this machine
+    and that nothing used (measured by the world process; NaN in-process, off Linux and in
+    older records); scenario: the resolved scenario as JSON.
     """
 
     t: np.ndarray
