@@ -86,6 +86,7 @@ def run(
         "generations_min": int(gens.min()) if gens.size else 0,
         "full_generations_fraction": round(float((gens >= full).mean()), 3) if gens.size else 0.0,
         "refined_fraction": round(float(record.refined.mean()), 3),
+        "refinement_late_fraction": round(float(record.refinement_late.mean()), 4),
         "error_start": round(float(record.error[0]), 3),
         "error_end": round(float(record.error[-1]), 3),
         "tick_late_max_ms": round(1000 * float(record.tick_late_s.max(initial=0.0)), 1),

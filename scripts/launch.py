@@ -238,7 +238,7 @@ def realtime_summary(record: RunRecord) -> str:
         f"generations   mean {gens.mean() if gens.size else 0:.1f}, "
         f"min {gens.min() if gens.size else 0} per robot-step",
         f"refined       {100 * record.refined.mean():.1f} % of robot-steps applied a "
-        "refinement sent after the first report",
+        f"refinement of their first report; {int(record.refinement_late.sum())} came too late",
         f"stale bests   {int(record.stale_bests.sum())}, world tick late max "
         f"{1000 * float(record.tick_late_s.max(initial=0.0)):.1f} ms",
         _slack_line(record.input_slack_s),

@@ -141,15 +141,17 @@ def test_a_refinement_after_the_tick_is_ignored_and_not_counted_as_a_late_input(
     world._apply(0, tick + 0.2)
     arrive(world, report(0, 0, 40, final=True), tick + 0.21, step=1)  # its refinement, late
     arrive(world, report(0, 1, 100, final=True), tick + 0.21, step=1)  # late, and not one
-    assert (world.late_refinements, world.late_reports) == (1, 1)
+    late = world.per_step["refinement_late"]
+    assert late[0].tolist() == [True, False, False] and world.late_reports == 1
     assert world.per_step["generations"][0, 0] == 20 and not world.per_step["refined"][0, 0]
     # A robot-step late as a whole counts once, its first and its final report alike; after
     # the run (the agents leaving), a report of any step is late.
     arrive(world, report(0, 2, 10, final=False), tick + 0.22, step=1)
     arrive(world, report(0, 2, 30, final=True), tick + 0.23, step=1)
     arrive(world, report(1, 2, 30, final=True), tick + 0.43, step=world.scenario.step_count)
-    assert (world.late_refinements, world.late_reports) == (1, 3)
+    assert int(late.sum()) == 1 and world.late_reports == 3
     assert world.drops.bad == 0
+    assert world.record().refinement_late[0].tolist() == [True, False, False]
 
 
 def test_a_world_waits_for_the_final_report_of_a_robot_that_refines() -> None:
@@ -212,13 +214,15 @@ def test_records_say_which_plans_were_refined_and_older_records_load_without(
     tmp_path: Path,
 ) -> None:
     record = run_inprocess(small_scenario(robots=3, duration_s=0.4))
-    assert record.refined.shape == (2, 3) and not record.refined.any()
     older = {f.name: getattr(record, f.name) for f in dataclasses.fields(record)}
-    del older["refined"]
+    for name in ("refined", "refinement_late"):
+        assert getattr(record, name).shape == (2, 3) and not getattr(record, name).any()
+        del older[name]
     np.savez(tmp_path / "older.npz", **older)
     loaded = RunRecord.load(tmp_path / "older.npz")
-    assert loaded.refined.shape == (2, 3) and loaded.refined.dtype == bool
-    assert not loaded.refined.any()
+    for name in ("refined", "refinement_late"):
+        assert getattr(loaded, name).shape == (2, 3) and getattr(loaded, name).dtype == bool
+        assert not getattr(loaded, name).any()
 
 
 def test_an_agent_refines_only_after_its_first_step_and_while_the_tick_is_ahead() -> None:

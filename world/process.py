@@ -126,9 +126,8 @@ class World:
         self.refined: set[int] = set()  # robots whose report of this step replaced one
         # Robot-steps (j, k) with a report after their step was applied, counted once each;
         # those whose applied report was not final had their input in time: a final one that
-        # comes later is a late refinement, not a late input.
+        # comes later is a late refinement (per_step["refinement_late"]), not a late input.
         self.late_reports = 0
-        self.late_refinements = 0
         self._late: set[tuple[int, int]] = set()
         self._unfinished: set[tuple[int, int]] = set()
         # Each robot's last plan (N, 2) and the step it was made for: its tail when silent.
@@ -358,7 +357,7 @@ class World:
         late = (robot, k)
         if late in self._unfinished:  # its input came in time; its refinement after the tick
             self._unfinished.discard(late)
-            self.late_refinements += 1
+            self.per_step["refinement_late"][k, robot] = True
         elif late not in self._late:  # after its deadline, or from a robot that froze
             self._late.add(late)
             self.late_reports += 1
@@ -399,10 +398,11 @@ def run_world(
         world.record().save(out)
     if world.late_reports:
         log.warning("%d reports came after their step was applied (ignored)", world.late_reports)
-    if world.late_refinements:
+    late_refinements = int(world.per_step["refinement_late"].sum())
+    if late_refinements:  # in the record and the launcher's summary too
         log.info(
             "%d refined reports came after their step's tick (its first report was applied)",
-            world.late_refinements,
+            late_refinements,
         )
     missing = int(world.per_step["input_missing"][: world.done].sum())
     if missing:

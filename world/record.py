@@ -32,7 +32,8 @@ class RunRecord:
     input_missing: (K, M) bool, the world applied the plan's tail (or a stop) instead;
     refined: (K, M) bool, the applied plan is a realtime agent's refinement: its final report,
     in by the tick, replaced its first (not final) one with more generations (False in
-    lockstep and in older records);
+    lockstep and in older records); refinement_late: (K, M) bool, the agent's final report
+    came after the tick, so its first report was applied (False in older records);
     dropped_messages: () bad or stale payloads dropped; injected_drops, injected_delays: (M,)
     best messages each robot's fault injection dropped or delayed (scenario [faults]); tick_late_s:
     (K,) how late the world published step k's states against its wall-clock schedule
@@ -64,6 +65,7 @@ class RunRecord:
     stale_bests: np.ndarray
     input_missing: np.ndarray
     refined: np.ndarray
+    refinement_late: np.ndarray
     dropped_messages: np.ndarray
     injected_drops: np.ndarray
     injected_delays: np.ndarray
@@ -99,7 +101,8 @@ class RunRecord:
         values.setdefault("input_slack_s", np.full(values["inputs"].shape[:2], np.nan))
         values.setdefault("cpu_stolen", np.full(len(values["inputs"]), np.nan))
         values.setdefault("cpu_idle", np.full(len(values["inputs"]), np.nan))
-        values.setdefault("refined", np.zeros(values["inputs"].shape[:2], dtype=bool))
+        for name in ("refined", "refinement_late"):
+            values.setdefault(name, np.zeros(values["inputs"].shape[:2], dtype=bool))
         values["scenario"] = str(values["scenario"])
         try:
             return cls(**values)
@@ -153,6 +156,7 @@ def per_step_arrays(steps: int, robots: int, generations: int) -> dict[str, np.n
         "stale_bests": np.zeros((steps, robots), dtype=np.int64),
         "input_missing": np.zeros((steps, robots), dtype=bool),
         "refined": np.zeros((steps, robots), dtype=bool),
+        "refinement_late": np.zeros((steps, robots), dtype=bool),
     }
 
 
