@@ -47,6 +47,7 @@ from world.runtime import (
     StopFlag,
     check_agent_timing,
     check_endpoint,
+    check_lead_in,
     check_lease,
     session_config,
 )
@@ -124,6 +125,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     group.add_argument(
         "--margin", type=float, metavar="SECONDS", help="realtime: agents stop this early"
+    )
+    group.add_argument(
+        "--lead-in",
+        type=float,
+        metavar="SECONDS",
+        help="realtime: step 0's states go out this long before its tick, while the robots "
+        "stand still (default: one control period; see python -m world --help)",
     )
     group.add_argument(
         "--round-budget",
@@ -270,6 +278,7 @@ def main(argv: list[str] | None = None) -> int:
         fail(f"--startup-timeout: must be > 0, got {args.startup_timeout}")
     try:
         check_agent_timing(args.margin, args.round_budget, args.max_lag, args.mode)
+        check_lead_in(args.lead_in)
         keys = KeySpace(args.run_id or new_run_id(), args.prefix)
         network = Network.from_args(
             args, robots=scenario.robot_count, lease_s=check_lease(args.lease)
@@ -278,6 +287,9 @@ def main(argv: list[str] | None = None) -> int:
         fail(str(exc))
     timing = ["--mode", args.mode, "--lease", f"{args.lease:g}"]
     agent_timing = list(timing)
+    world_timing = list(timing)
+    if args.lead_in is not None:
+        world_timing += ["--lead-in", f"{args.lead_in:g}"]
     if args.margin is not None:
         agent_timing += ["--margin", f"{args.margin:g}"]
     if args.round_budget is not None:
@@ -292,7 +304,7 @@ def main(argv: list[str] | None = None) -> int:
         network,
         args.out,
         args.startup_timeout,
-        world_options=timing,
+        world_options=world_timing,
         agent_options=agent_timing,
         restart=args.restart,
         viz=viz,

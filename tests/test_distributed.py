@@ -378,6 +378,8 @@ def child_pid(parent: int, marker: str) -> int:
         (["-m", "scripts.launch", "--listen", "tcp/127.0.0.1:99999"], "endpoint"),
         (["-m", "scripts.launch", "--run-id", "a/b"], "run id"),
         (["-m", "scripts.launch", "--startup-timeout", "0"], "--startup-timeout"),
+        (["-m", "scripts.launch", "--lead-in", "-0.1"], "--lead-in: must be in [0, 10]"),
+        (["-m", "world", "--run-id", "r", "--lead-in", "11"], "--lead-in: must be in [0, 10]"),
         (["-m", "world", "--run-id", "r", "--router", "tcp/x"], "endpoint"),
         (["-m", "world", "--run-id", "r", "--scenario", "/no/such.toml"], "cannot read"),
         (["-m", "agents", "--run-id", "r", "--robot", "-1"], "--robot"),

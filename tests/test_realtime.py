@@ -109,9 +109,12 @@ def test_realtime_paper_scenario_meets_its_deadlines(tmp_path: Path) -> None:
     assert record.tick_late_s.max() < DT_S
     assert (gens >= 1).all() and record.repaired.mean() > 0.5
     # Each report's arrival before the tick it was due at, as the world timed it (a report
-    # that came in the wait's last microseconds may read a hair below zero).
+    # that came in the wait's last microseconds may read a hair below zero); step 0's
+    # states went out a lead-in of one period before its tick.
     slack = record.input_slack_s
-    timed = (slack > -1e-3) & (slack < DT_S)
+    due_s = np.full((len(slack), 1), DT_S)
+    due_s[0] = 2 * DT_S
+    timed = (slack > -1e-3) & (slack < due_s)
     assert timed.all(), np.argwhere(~timed)
 
 
@@ -272,6 +275,27 @@ def test_a_deadline_counts_from_the_tick_when_the_state_left_after_it() -> None:
     before, deadline, after = deadline_of_a_state(since_tick_s=0.04, busy_s=0.0)
     budget = default_scenario().run.dt_s - AgentOptions().margin_s - 0.04
     assert before + budget <= deadline <= after + budget
+
+
+def test_a_deadline_counts_from_the_tick_when_the_state_left_before_it() -> None:
+    """Step 0's states go out a lead-in before its tick: the deadline is that much later."""
+    before, deadline, after = deadline_of_a_state(since_tick_s=-0.15, busy_s=0.0)
+    budget = default_scenario().run.dt_s - AgentOptions().margin_s + 0.15
+    assert before + budget <= deadline <= after + budget
+
+
+def test_step_0_has_a_lead_in_before_its_tick(tmp_path: Path) -> None:
+    """With --lead-in 1.0 the first reports are due 1.2 s after the first states (the small
+    scenario's reports take milliseconds), the later ones a period after their states."""
+    record = run_to_the_end(
+        tmp_path, "--scenario", str(small(tmp_path, 1.0)), "--lead-in", "1.0", timeout_s=90
+    )
+    complete(record, 5)
+    assert record.deadline_met.all() and not record.input_missing.any()
+    slack = record.input_slack_s
+    assert (slack[0] > 1.0).all() and (slack[0] < 1.0 + DT_S).all(), slack[0]
+    assert (slack[1:] < DT_S).all(), slack[1:]
+    assert record.tick_late_s.max() < DT_S
 
 
 def mailbox_with_neighbours(options: AgentOptions) -> Mailbox:

@@ -152,6 +152,8 @@ def test_state_round_trip_is_exact() -> None:
     assert msg.since_tick_s == 0.0  # lockstep: no tick
     timed = encode_state(4, 2, state, since_tick_s=0.0375)
     assert decode_state(timed, robot=2, limits=LIMITS, step=4).since_tick_s == 0.0375
+    early = encode_state(0, 2, state, since_tick_s=-0.2)  # step 0, a lead-in before its tick
+    assert decode_state(early, robot=2, limits=LIMITS, step=0).since_tick_s == -0.2
 
 
 def test_best_round_trip_is_exact() -> None:
@@ -248,7 +250,7 @@ BAD_STATES: list[tuple[str, bytes, str]] = [
     ("inf", raw(**state_fields(state=pack_array(np.array([0, 0, np.inf])))), "finite"),
     ("far away", raw(**state_fields(state=pack_array(np.array([1e9, 0, 0])))), "out of bounds"),
     ("huge array", raw(**state_fields(state=pack_array(np.zeros(100_000)))), "exceeds"),
-    ("published before its tick", raw(**state_fields(since_tick_s=-0.001)), "since_tick_s"),
+    ("lead-in too long", raw(**state_fields(since_tick_s=-10.5)), "since_tick_s"),
     ("since tick NaN", raw(**state_fields(since_tick_s=float("nan"))), "since_tick_s"),
     ("since tick inf", raw(**state_fields(since_tick_s=float("inf"))), "since_tick_s"),
     ("since tick as int", raw(**state_fields(since_tick_s=0)), "since_tick_s: must be a float"),

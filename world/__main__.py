@@ -14,6 +14,7 @@ from world.runtime import (
     StopFlag,
     add_session_arguments,
     check_endpoint,
+    check_lead_in,
     config_from_args,
     setup_logging,
 )
@@ -59,6 +60,13 @@ def build_parser() -> argparse.ArgumentParser:
         "wall clock every dt (default: %(default)s)",
     )
     parser.add_argument(
+        "--lead-in",
+        type=float,
+        metavar="SECONDS",
+        help="realtime: step 0's states go out this long before its tick, while the robots "
+        "stand still (default: one control period; at most 10)",
+    )
+    parser.add_argument(
         "--wait-viz",
         type=float,
         default=0.0,
@@ -102,6 +110,7 @@ def main(argv: list[str] | None = None) -> int:
     if not 0 <= args.wait_viz <= 600:
         fail(f"--wait-viz: must be in [0, 600] seconds, got {args.wait_viz}")
     try:
+        check_lead_in(args.lead_in)
         keys = KeySpace(args.run_id, args.prefix)
         if args.router is not None:
             check_endpoint(args.router)
@@ -121,6 +130,7 @@ def main(argv: list[str] | None = None) -> int:
         stop=stop,
         mode=args.mode,
         wait_viz_s=args.wait_viz,
+        lead_in_s=args.lead_in,
     )
 
 

@@ -4,13 +4,14 @@ Each step the world publishes every robot's state at t_k with the step's roster 
 whose `ready` token it holds), collects the roster's reports, advances the plant by dt and
 publishes the step's telemetry. lockstep: it waits until every roster robot that is still alive
 has reported. realtime: step k's states go out at t0 + k dt on the wall clock and its reports
-must arrive before t0 + (k + 1) dt; an agent that reports at its safe stop and goes on refining
-marks that report not final, and its final one, if in by then, replaces it. A robot without a
-report (dead, frozen, late, or outside the roster) follows the tail of its last plan, then
-stands still (v = omega = 0). The record is built from the same arrays as the in-process
-loop's, so a lockstep run without faults is the same record whatever the transport. After the
-last step the world publishes the states at t_K (the agents' signal to leave) and waits briefly
-for them to go.
+must arrive before t0 + (k + 1) dt, where t0 comes a lead-in (default one period) after step
+0's states went out: the robots stand still while their controllers make the first plan. An
+agent that reports at its safe stop and goes on refining marks that report not final, and its
+final one, if in by then, replaces it. A robot without a report (dead, frozen, late, or outside
+the roster) follows the tail of its last plan, then stands still (v = omega = 0). The record is
+built from the same arrays as the in-process loop's, so a lockstep run without faults is the
+same record whatever the transport. After the last step the world publishes the states at t_K
+(the agents' signal to leave) and waits briefly for them to go.
 """
 
 from __future__ import annotations
@@ -97,11 +98,14 @@ class World:
         *,
         mode: str = "lockstep",
         wait_viz_s: float = 0.0,
+        lead_in_s: float | None = None,
     ) -> None:
         if mode not in MODES:
             raise ValueError(f"mode: must be one of {', '.join(MODES)}, got {mode!r}")
         self.mode = mode
         self.wait_viz_s = wait_viz_s
+        # realtime: step 0's states go out this long before its tick (None: one period)
+        self.lead_in_s = scenario.run.dt_s if lead_in_s is None else lead_in_s
         self.scenario = scenario
         self.keys = keys
         self.stop = stop
@@ -187,13 +191,15 @@ class World:
             freeze_heap()
             self.running = True
             dt_s = self.scenario.run.dt_s
-            t0 = time.perf_counter()
+            start = time.perf_counter()
+            t0 = start + self.lead_in_s  # step 0's tick
             for k in range(self.scenario.step_count):
                 deadline = tick = None
                 if self.mode == "realtime":
                     tick = t0 + k * dt_s
-                    self._idle_until(tick, step=k)  # late reports of k - 1: counted, dropped
-                    self.tick_late_s[k] = max(0.0, time.perf_counter() - tick)
+                    due = start if k == 0 else tick  # when the step's states go out
+                    self._idle_until(due, step=k)  # late reports of k - 1: counted, dropped
+                    self.tick_late_s[k] = max(0.0, time.perf_counter() - due)
                     deadline = tick + dt_s
                 self._step_begins(k)
                 self.roster = np.array([j in self.presence.ready for j in robots])
@@ -373,12 +379,14 @@ def run_world(
     stop: StopFlag,
     mode: str = "lockstep",
     wait_viz_s: float = 0.0,
+    lead_in_s: float | None = None,
 ) -> int:
     """Run the world until the scenario ends or a signal; write the record; the exit code.
 
-    wait_viz_s: once the robots are ready, wait up to this long for the Rerun logger's token.
+    wait_viz_s: once the robots are ready, wait up to this long for the Rerun logger's token;
+    lead_in_s: realtime, how long before step 0's tick its states go out (None: one period).
     """
-    world = World(scenario, keys, stop, mode=mode, wait_viz_s=wait_viz_s)
+    world = World(scenario, keys, stop, mode=mode, wait_viz_s=wait_viz_s, lead_in_s=lead_in_s)
     try:
         session = open_session(config)
     except zenoh.ZError as exc:

@@ -18,7 +18,7 @@ from typing import Any
 
 import zenoh
 
-from world.wire import DEFAULT_PREFIX, KeySpace, WireError
+from world.wire import DEFAULT_PREFIX, MAX_LEAD_IN_S, KeySpace, WireError
 
 EXIT_OK = 0
 EXIT_FAILED = 1
@@ -140,6 +140,13 @@ def check_lease(lease_s: float) -> float:
     if not 0.1 <= lease_s <= 600:
         raise WireError(f"--lease: must be in [0.1, 600] seconds, got {lease_s}")
     return lease_s
+
+
+def check_lead_in(lead_in_s: float | None) -> float | None:
+    """--lead-in (None: the world's default, one control period)."""
+    if lead_in_s is not None and not 0 <= lead_in_s <= MAX_LEAD_IN_S:
+        raise WireError(f"--lead-in: must be in [0, {MAX_LEAD_IN_S:g}] seconds, got {lead_in_s}")
+    return lead_in_s
 
 
 def config_from_args(

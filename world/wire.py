@@ -233,6 +233,11 @@ class Limits:
 # Messages
 
 
+# Real time: the longest lead-in of step 0 (its states go out this long before its tick at
+# most; a lead-in is a few control periods).
+MAX_LEAD_IN_S = 10.0
+
+
 @dataclass(frozen=True)
 class StateMessage:
     """Robot `robot`'s true state at t_k: state (3,) [x_m, y_m, theta_rad].
@@ -242,6 +247,8 @@ class StateMessage:
     since_tick_s: in real time, how long after its tick the world published this state (the
     states go out one by one: with 50 robots the last left 11-43 ms after the first); the
     robot's deadline counts from the tick, not from when its own state happened to arrive.
+    Negative for step 0, whose states go out a lead-in before its tick (at most
+    MAX_LEAD_IN_S).
     """
 
     k: int
@@ -336,8 +343,9 @@ def decode_state(
     _finite(state, "state")
     if np.abs(state[:2]).max() > MAX_POSITION_M or abs(state[2]) > MAX_POSITION_M:
         raise WireError(f"state: out of bounds, got {state.tolist()}")
-    # Finite and >= 0; no upper cap: a world far behind its schedule is still the world.
-    since_tick_s = _float(msg, "since_tick_s", 0.0) if "since_tick_s" in msg else 0.0
+    # Finite and >= -MAX_LEAD_IN_S; no upper cap: a world far behind its schedule is still the
+    # world.
+    since_tick_s = _float(msg, "since_tick_s", -MAX_LEAD_IN_S) if "since_tick_s" in msg else 0.0
     return StateMessage(k, robot, state, roster, since_tick_s)
 
 
