@@ -278,7 +278,7 @@ def main(argv: list[str] | None = None) -> int:
         fail(f"--startup-timeout: must be > 0, got {args.startup_timeout}")
     try:
         check_agent_timing(args.margin, args.round_budget, args.max_lag, args.mode)
-        check_lead_in(args.lead_in)
+        check_lead_in(args.lead_in, args.mode)
         keys = KeySpace(args.run_id or new_run_id(), args.prefix)
         network = Network.from_args(
             args, robots=scenario.robot_count, lease_s=check_lease(args.lease)

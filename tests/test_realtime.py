@@ -285,16 +285,15 @@ def test_a_deadline_counts_from_the_tick_when_the_state_left_before_it() -> None
 
 
 def test_step_0_has_a_lead_in_before_its_tick(tmp_path: Path) -> None:
-    """With --lead-in 1.0 the first reports are due 1.2 s after the first states (the small
-    scenario's reports take milliseconds), the later ones a period after their states."""
+    """With --lead-in 1.0 the first reports are due 1.2 s after the first states: more than a
+    period before their deadline even if the first step's rounds wait their whole budget (40
+    generations x 10 ms), which no report of a later step can be."""
     record = run_to_the_end(
         tmp_path, "--scenario", str(small(tmp_path, 1.0)), "--lead-in", "1.0", timeout_s=90
     )
     complete(record, 5)
     assert record.deadline_met.all() and not record.input_missing.any()
-    slack = record.input_slack_s
-    assert (slack[0] > 1.0).all() and (slack[0] < 1.0 + DT_S).all(), slack[0]
-    assert (slack[1:] < DT_S).all(), slack[1:]
+    assert (record.input_slack_s[0] > DT_S).all(), record.input_slack_s[0]
     assert record.tick_late_s.max() < DT_S
 
 

@@ -110,7 +110,7 @@ def main(argv: list[str] | None = None) -> int:
     if not 0 <= args.wait_viz <= 600:
         fail(f"--wait-viz: must be in [0, 600] seconds, got {args.wait_viz}")
     try:
-        check_lead_in(args.lead_in)
+        check_lead_in(args.lead_in, args.mode)
         keys = KeySpace(args.run_id, args.prefix)
         if args.router is not None:
             check_endpoint(args.router)

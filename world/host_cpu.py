@@ -69,9 +69,9 @@ def cpu_shares(before: CpuTimes | None, after: CpuTimes | None) -> tuple[float, 
 
 def step_shares_percent(stolen: np.ndarray, idle: np.ndarray) -> dict[str, float] | None:
     """A record's per-step shares (cpu_stolen, cpu_idle) in %: the mean over the measured steps
-    of the share stolen (real-time steps all last dt; lockstep steps differ, so there it is a
-    mean per step, not per second), the most stolen in one step and the mean idle; None when no
-    step was measured (in-process, off Linux, an older record)."""
+    of the share stolen (real-time steps last dt, step 0 its lead-in more; lockstep steps
+    differ, so there it is a mean per step, not per second), the most stolen in one step and
+    the mean idle; None when no step was measured (in-process, off Linux, an older record)."""
     known = np.isfinite(stolen) & np.isfinite(idle)
     if not known.any():
         return None

@@ -3,9 +3,9 @@
 Each step the world publishes every robot's state at t_k with the step's roster (the robots
 whose `ready` token it holds), collects the roster's reports, advances the plant by dt and
 publishes the step's telemetry. lockstep: it waits until every roster robot that is still alive
-has reported. realtime: step k's states go out at t0 + k dt on the wall clock and its reports
-must arrive before t0 + (k + 1) dt, where t0 comes a lead-in (default one period) after step
-0's states went out: the robots stand still while their controllers make the first plan. An
+has reported. realtime: the world ticks at t0 + k dt on the wall clock; step k's states go out
+at its tick (step 0's a lead-in, default one period, before it, while the robots stand still
+and their controllers make the first plan) and its reports must arrive before t0 + (k + 1) dt. An
 agent that reports at its safe stop and goes on refining marks that report not final, and its
 final one, if in by then, replaces it. A robot without a report (dead, frozen, late, or outside
 the roster) follows the tail of its last plan, then stands still (v = omega = 0). The record is
@@ -43,6 +43,7 @@ from world.runtime import (
 from world.scenario import Scenario
 from world.telemetry import StepTelemetry
 from world.wire import (
+    MAX_LEAD_IN_S,
     DropCounter,
     KeySpace,
     Limits,
@@ -102,6 +103,8 @@ class World:
     ) -> None:
         if mode not in MODES:
             raise ValueError(f"mode: must be one of {', '.join(MODES)}, got {mode!r}")
+        if lead_in_s is not None and not 0 <= lead_in_s <= MAX_LEAD_IN_S:  # the agents' bound
+            raise ValueError(f"lead_in_s: must be in [0, {MAX_LEAD_IN_S:g}], got {lead_in_s}")
         self.mode = mode
         self.wait_viz_s = wait_viz_s
         # realtime: step 0's states go out this long before its tick (None: one period)

@@ -33,7 +33,8 @@ class RunRecord:
     refined: (K, M) bool, the applied plan is a realtime agent's refinement: its final report,
     in by the tick, replaced its first (not final) one with more generations (False in
     lockstep and in older records); refinement_late: (K, M) bool, the agent's final report
-    came after the tick, so its first report was applied (False in older records);
+    came after the tick, so its first report was applied (False in lockstep and in older
+    records);
     dropped_messages: () bad or stale payloads dropped; injected_drops, injected_delays: (M,)
     best messages each robot's fault injection dropped or delayed (scenario [faults]); tick_late_s:
     (K,) how late the world published step k's states against its wall-clock schedule

@@ -142,9 +142,13 @@ def check_lease(lease_s: float) -> float:
     return lease_s
 
 
-def check_lead_in(lead_in_s: float | None) -> float | None:
-    """--lead-in (None: the world's default, one control period)."""
-    if lead_in_s is not None and not 0 <= lead_in_s <= MAX_LEAD_IN_S:
+def check_lead_in(lead_in_s: float | None, mode: str) -> float | None:
+    """--lead-in in `mode` (None: the world's default, one control period)."""
+    if lead_in_s is None:
+        return None
+    if mode != "realtime":
+        raise WireError("--lead-in: only with --mode realtime (lockstep has no ticks)")
+    if not 0 <= lead_in_s <= MAX_LEAD_IN_S:
         raise WireError(f"--lead-in: must be in [0, {MAX_LEAD_IN_S:g}] seconds, got {lead_in_s}")
     return lead_in_s
 
