@@ -16,7 +16,7 @@ import sys
 import textwrap
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -56,6 +56,7 @@ PER_STEP = [
     rec.GENERATIONS,
     rec.DEADLINE_MISSES,
     rec.INPUTS_MISSING,
+    rec.STALE_BESTS,
     rec.BEST_COST,
     rec.CONVERGENCE_CURVES,
 ]
@@ -288,6 +289,9 @@ def test_inprocess_run_records_every_entity_at_every_step(tmp_path: Path) -> Non
 
 def test_replay_logs_the_record(tmp_path: Path, tiny_record: RunRecord) -> None:
     npz, out = tmp_path / "run.npz", tmp_path / "replay.rrd"
+    # In-process runs use no stale bests; give each robot-step its own count to find again.
+    stale = np.arange(tiny_record.stale_bests.size).reshape(tiny_record.stale_bests.shape)
+    tiny_record = replace(tiny_record, stale_bests=stale)
     tiny_record.save(npz)
     done = subprocess.run(
         [sys.executable, "-m", "viz", "--record", str(npz), "--save", str(out)],
@@ -314,6 +318,7 @@ def test_replay_logs_the_record(tmp_path: Path, tiny_record: RunRecord) -> None:
         scalars(entities[f"/{rec.RESIDUAL_AFTER}"]), tiny_record.terminal_residual
     )
     np.testing.assert_array_equal(scalars(entities[f"/{rec.GENERATIONS}"]), tiny_record.generations)
+    np.testing.assert_array_equal(scalars(entities[f"/{rec.STALE_BESTS}"]), tiny_record.stale_bests)
 
 
 def free_port() -> int:

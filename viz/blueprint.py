@@ -97,6 +97,7 @@ def default_blueprint(scenario: Scenario, *, play_state: str = "following") -> r
                     (rec.BEST_COST, "Best cost J_j"),
                     (rec.DEADLINE_MISSES, "Deadline misses (total)"),
                     (rec.INPUTS_MISSING, "Inputs missing (total)"),
+                    (rec.STALE_BESTS, "Stale neighbour bests used (per step)"),
                 )
             ),
             active_tab=0,

@@ -53,6 +53,7 @@ RESIDUAL_AFTER = "plots/residual/after_repair"
 GENERATIONS = "plots/solver/generations"
 DEADLINE_MISSES = "plots/solver/deadline_misses"
 INPUTS_MISSING = "plots/solver/inputs_missing"
+STALE_BESTS = "plots/solver/stale_bests"
 BEST_COST = "plots/solver/best_cost"
 CONVERGENCE = "convergence"
 CONVERGENCE_AXES = "convergence/axes"
@@ -178,6 +179,7 @@ class RunLogger:
             GENERATIONS: rr.SeriesLines(colors=colors, names=names),
             DEADLINE_MISSES: rr.SeriesLines(colors=colors, names=names),
             INPUTS_MISSING: rr.SeriesLines(colors=colors, names=names),
+            STALE_BESTS: rr.SeriesLines(colors=colors, names=names),
             BEST_COST: rr.SeriesLines(colors=colors, names=names),
         }
         for path, archetype in styles.items():
@@ -237,6 +239,7 @@ class RunLogger:
         self._inputs_missing += np.asarray(telemetry.input_missing, dtype=bool)
         add(DEADLINE_MISSES, rr.Scalars, k, t_s, scalars=self._deadline_misses.copy())
         add(INPUTS_MISSING, rr.Scalars, k, t_s, scalars=self._inputs_missing.copy())
+        add(STALE_BESTS, rr.Scalars, k, t_s, scalars=np.asarray(telemetry.stale_bests, dtype=float))
         history = np.asarray(telemetry.cost_history, dtype=float)
         add(BEST_COST, rr.Scalars, k, t_s, scalars=last_finite(history))
         add(CONVERGENCE_CURVES, rr.LineStrips2D, k, t_s, strips=convergence_curves(history))
