@@ -57,6 +57,7 @@ PER_STEP = [
     rec.DEADLINE_MISSES,
     rec.INPUTS_MISSING,
     rec.STALE_BESTS,
+    rec.REFINED,
     rec.BEST_COST,
     rec.CONVERGENCE_CURVES,
 ]
@@ -289,9 +290,11 @@ def test_inprocess_run_records_every_entity_at_every_step(tmp_path: Path) -> Non
 
 def test_replay_logs_the_record(tmp_path: Path, tiny_record: RunRecord) -> None:
     npz, out = tmp_path / "run.npz", tmp_path / "replay.rrd"
-    # In-process runs use no stale bests; give each robot-step its own count to find again.
+    # In-process runs use no stale bests and no refinement; give each robot-step its own count
+    # and a pattern of refined plans to find again.
     stale = np.arange(tiny_record.stale_bests.size).reshape(tiny_record.stale_bests.shape)
-    tiny_record = replace(tiny_record, stale_bests=stale)
+    refined = stale % 3 == 1
+    tiny_record = replace(tiny_record, stale_bests=stale, refined=refined)
     tiny_record.save(npz)
     done = subprocess.run(
         [sys.executable, "-m", "viz", "--record", str(npz), "--save", str(out)],
@@ -319,6 +322,7 @@ def test_replay_logs_the_record(tmp_path: Path, tiny_record: RunRecord) -> None:
     )
     np.testing.assert_array_equal(scalars(entities[f"/{rec.GENERATIONS}"]), tiny_record.generations)
     np.testing.assert_array_equal(scalars(entities[f"/{rec.STALE_BESTS}"]), tiny_record.stale_bests)
+    np.testing.assert_array_equal(scalars(entities[f"/{rec.REFINED}"]), np.cumsum(refined, axis=0))
 
 
 def free_port() -> int:

@@ -15,6 +15,7 @@ from world.runtime import check_endpoint, session_config
 from world.scenario import scenario_from_dict
 from world.telemetry import StepTelemetry
 from world.wire import (
+    _TELEMETRY_ARRAYS,
     DEFAULT_PREFIX,
     SCHEMA_VERSION,
     DropCounter,
@@ -195,12 +196,13 @@ def test_telemetry_round_trip_keeps_values_and_dtypes() -> None:
         deadline_met=np.array([True, True, False]),
         input_missing=np.array([False, False, True]),
         stale_bests=np.array([0, 4, 1]),
+        refined=np.array([False, True, True]),
         compute_s=rng.uniform(size=m),
     )
     payload = encode_telemetry(sent)
     for got in (decode_telemetry(payload, limits=LIMITS), decode_telemetry(payload)):
         assert (got.k, got.t_s) == (sent.k, sent.t_s)
-        for name in ("states", "inputs", "plans", "repaired", "generations", "cost_history"):
+        for name in _TELEMETRY_ARRAYS:
             want, have = getattr(sent, name), getattr(got, name)
             assert have.dtype == np.asarray(want).dtype or have.dtype == np.int64
             assert have.shape == want.shape
@@ -440,6 +442,7 @@ def _telemetry() -> StepTelemetry:
         deadline_met=np.ones(m, bool),
         input_missing=np.zeros(m, bool),
         stale_bests=np.zeros(m, np.int64),
+        refined=np.zeros(m, bool),
         compute_s=np.zeros(m),
     )
 

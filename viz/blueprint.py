@@ -98,6 +98,7 @@ def default_blueprint(scenario: Scenario, *, play_state: str = "following") -> r
                     (rec.DEADLINE_MISSES, "Deadline misses (total)"),
                     (rec.INPUTS_MISSING, "Inputs missing (total)"),
                     (rec.STALE_BESTS, "Stale neighbour bests used (per step)"),
+                    (rec.REFINED, "Refined plans applied (total)"),
                 )
             ),
             active_tab=0,

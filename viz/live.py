@@ -75,6 +75,7 @@ def telemetry_from_result(
         deadline_met=np.ones(robots, dtype=bool),
         input_missing=np.zeros(robots, dtype=bool),
         stale_bests=np.zeros(robots, dtype=np.int64),
+        refined=np.zeros(robots, dtype=bool),
         compute_s=np.zeros(robots),
     )
 

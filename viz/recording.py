@@ -54,6 +54,7 @@ GENERATIONS = "plots/solver/generations"
 DEADLINE_MISSES = "plots/solver/deadline_misses"
 INPUTS_MISSING = "plots/solver/inputs_missing"
 STALE_BESTS = "plots/solver/stale_bests"
+REFINED = "plots/solver/refined"
 BEST_COST = "plots/solver/best_cost"
 CONVERGENCE = "convergence"
 CONVERGENCE_AXES = "convergence/axes"
@@ -104,6 +105,7 @@ class RunLogger:
         self._previous_xy_m: np.ndarray | None = None
         self._deadline_misses = np.zeros(self.count)
         self._inputs_missing = np.zeros(self.count)
+        self._refined = np.zeros(self.count)
         self._rows: dict[str, _Rows] = {}
         self._sent_at = time.monotonic()
         self.send_interval_s = SEND_INTERVAL_S
@@ -180,6 +182,7 @@ class RunLogger:
             DEADLINE_MISSES: rr.SeriesLines(colors=colors, names=names),
             INPUTS_MISSING: rr.SeriesLines(colors=colors, names=names),
             STALE_BESTS: rr.SeriesLines(colors=colors, names=names),
+            REFINED: rr.SeriesLines(colors=colors, names=names),
             BEST_COST: rr.SeriesLines(colors=colors, names=names),
         }
         for path, archetype in styles.items():
@@ -240,6 +243,8 @@ class RunLogger:
         add(DEADLINE_MISSES, rr.Scalars, k, t_s, scalars=self._deadline_misses.copy())
         add(INPUTS_MISSING, rr.Scalars, k, t_s, scalars=self._inputs_missing.copy())
         add(STALE_BESTS, rr.Scalars, k, t_s, scalars=np.asarray(telemetry.stale_bests, dtype=float))
+        self._refined += np.asarray(telemetry.refined, dtype=bool)
+        add(REFINED, rr.Scalars, k, t_s, scalars=self._refined.copy())
         history = np.asarray(telemetry.cost_history, dtype=float)
         add(BEST_COST, rr.Scalars, k, t_s, scalars=last_finite(history))
         add(CONVERGENCE_CURVES, rr.LineStrips2D, k, t_s, strips=convergence_curves(history))

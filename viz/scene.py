@@ -80,6 +80,7 @@ def check_telemetry(scenario: Scenario, telemetry: StepTelemetry) -> None:
         "deadline_met": (m,),
         "input_missing": (m,),
         "stale_bests": (m,),
+        "refined": (m,),
         "compute_s": (m,),
     }
     if not 0 <= telemetry.k <= scenario.step_count:

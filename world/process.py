@@ -254,6 +254,7 @@ class World:
             deadline_met=per_step["deadline_met"][k],
             input_missing=per_step["input_missing"][k],
             stale_bests=per_step["stale_bests"][k],
+            refined=per_step["refined"][k],
             compute_s=per_step["compute_s"][k],
         )
 

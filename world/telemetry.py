@@ -17,7 +17,8 @@ class StepTelemetry:
     plans: (M, N, 2) each robot's final plan; repaired: (M,) bool; terminal_residual,
     opening_residual: (M,) |e_jy(t_k + T)| of the plan and of the unrepaired opening plan;
     generations: (M,) int; cost_history: (M, L) global-best cost per generation (NaN past the
-    last); deadline_met, input_missing: (M,) bool; stale_bests: (M,) int; compute_s: (M,).
+    last); deadline_met, input_missing: (M,) bool; stale_bests: (M,) int; refined: (M,) bool,
+    the applied plan is the agent's refinement (record.refined); compute_s: (M,).
     """
 
     k: int
@@ -33,6 +34,7 @@ class StepTelemetry:
     deadline_met: np.ndarray
     input_missing: np.ndarray
     stale_bests: np.ndarray
+    refined: np.ndarray
     compute_s: np.ndarray
 
 
@@ -52,5 +54,6 @@ def telemetry_from_record(record: RunRecord, k: int) -> StepTelemetry:
         deadline_met=record.deadline_met[k],
         input_missing=record.input_missing[k],
         stale_bests=record.stale_bests[k],
+        refined=record.refined[k],
         compute_s=record.compute_s[k],
     )

@@ -543,6 +543,7 @@ _TELEMETRY_ARRAYS: dict[str, str] = {
     "deadline_met": "|b1",
     "input_missing": "|b1",
     "stale_bests": "<i8",
+    "refined": "|b1",
     "compute_s": "<f8",
 }
 
