@@ -55,6 +55,7 @@ DEADLINE_MISSES = "plots/solver/deadline_misses"
 INPUTS_MISSING = "plots/solver/inputs_missing"
 STALE_BESTS = "plots/solver/stale_bests"
 REFINED = "plots/solver/refined"
+RUNNING_TOTALS = (DEADLINE_MISSES, INPUTS_MISSING, REFINED)
 BEST_COST = "plots/solver/best_cost"
 CONVERGENCE = "convergence"
 CONVERGENCE_AXES = "convergence/axes"
@@ -103,9 +104,8 @@ class RunLogger:
         self._edges = graph_edges(scenario)
         self._leaders = np.array(scenario.leaders, dtype=np.intp)
         self._previous_xy_m: np.ndarray | None = None
-        self._deadline_misses = np.zeros(self.count)
-        self._inputs_missing = np.zeros(self.count)
-        self._refined = np.zeros(self.count)
+        # Running totals per robot of the per-step flags counted in the solver plots.
+        self._totals = {path: np.zeros(self.count) for path in RUNNING_TOTALS}
         self._rows: dict[str, _Rows] = {}
         self._sent_at = time.monotonic()
         self.send_interval_s = SEND_INTERVAL_S
@@ -238,13 +238,15 @@ class RunLogger:
             scalars=np.asarray(telemetry.terminal_residual, dtype=float),
         )
         add(GENERATIONS, rr.Scalars, k, t_s, scalars=np.asarray(telemetry.generations, dtype=float))
-        self._deadline_misses += ~np.asarray(telemetry.deadline_met, dtype=bool)
-        self._inputs_missing += np.asarray(telemetry.input_missing, dtype=bool)
-        add(DEADLINE_MISSES, rr.Scalars, k, t_s, scalars=self._deadline_misses.copy())
-        add(INPUTS_MISSING, rr.Scalars, k, t_s, scalars=self._inputs_missing.copy())
+        flags = {
+            DEADLINE_MISSES: ~np.asarray(telemetry.deadline_met, dtype=bool),
+            INPUTS_MISSING: np.asarray(telemetry.input_missing, dtype=bool),
+            REFINED: np.asarray(telemetry.refined, dtype=bool),
+        }
+        for path, flag in flags.items():
+            self._totals[path] += flag
+            add(path, rr.Scalars, k, t_s, scalars=self._totals[path].copy())
         add(STALE_BESTS, rr.Scalars, k, t_s, scalars=np.asarray(telemetry.stale_bests, dtype=float))
-        self._refined += np.asarray(telemetry.refined, dtype=bool)
-        add(REFINED, rr.Scalars, k, t_s, scalars=self._refined.copy())
         history = np.asarray(telemetry.cost_history, dtype=float)
         add(BEST_COST, rr.Scalars, k, t_s, scalars=last_finite(history))
         add(CONVERGENCE_CURVES, rr.LineStrips2D, k, t_s, strips=convergence_curves(history))
