@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tests.test_distributed import finish, free_port, start
+from tests.test_distributed import finish, free_port, group_gone, start
 from world.convergence import THRESHOLD
 from world.record import RunRecord
 
@@ -54,6 +54,7 @@ def test_twenty_percent_of_bests_dropped_the_run_completes_and_converges(tmp_pat
     )
     code, stdout, stderr = finish(proc, timeout_s=150)
     assert code == 0, stderr[-3000:]
+    assert group_gone(proc.pid)  # no agent or world left behind
     record = RunRecord.load(out)
     assert len(record.inputs) == 100 and not record.input_missing.any()
     sent = record.generations.sum(axis=0) + 100  # bests of numbers 0..L per step
