@@ -195,9 +195,8 @@ def test_a_realtime_run_with_a_short_first_phase_refines_its_steps(tmp_path: Pat
     scenario.write_text(REFINE_RT)
     means = {}
     for variant in ((), ("--no-refine",)):
-        margin = ("--margin", "0.19")
         record = run_to_the_end(
-            tmp_path, "--scenario", str(scenario), *margin, *variant, timeout_s=90
+            tmp_path, "--scenario", str(scenario), "--margin", "0.19", *variant, timeout_s=90
         )
         complete(record, 15)
         assert not record.input_missing.any() and record.deadline_met.all()
