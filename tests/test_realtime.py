@@ -141,7 +141,13 @@ def test_sigkill_at_5_s_the_run_goes_on_and_the_robot_halts(tmp_path: Path) -> N
     assert (record.inputs[missing[0] + 10 :, 1] == 0).all()
     others = [0, 2]
     assert not record.input_missing[:, others].any()
-    assert np.abs(record.error_robot[:, others]).max() < 5.0  # bounded, not diverging
+    # The others keep to the desired points that their neighbours' true states give (robot 1's
+    # is where it stopped): from the kill on, e_j's position part stays small (measured over
+    # ten runs, three beside a one-core busy loop: 0.19 to 0.49). Its heading part is bounded
+    # by construction ((N_j + mu_j) pi, a sum of wrapped differences) and exceeds pi in the
+    # start's turns, so it is no test of divergence.
+    after = np.abs(record.error_robot[missing[0] :, others, :2])
+    assert after.max() < 1.0, f"e_j position part after the kill: max {after.max():.3f}"
 
 
 def test_sigkill_with_restart_rejoins_and_converges_again(tmp_path: Path) -> None:
