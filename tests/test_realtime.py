@@ -147,13 +147,13 @@ def test_realtime_paper_scenario_meets_its_deadlines(tmp_path: Path) -> None:
     assert missed.mean() <= 0.01 and hit >= 0.99, np.argwhere(missed)
     assert record.tick_late_s.max() < DT_S
     assert (gens >= 1).all() and record.repaired.mean() > 0.5
-    # Each report's arrival before the tick it was due at, as the world timed it (a report
-    # that came in the wait's last microseconds may read a hair below zero); step 0's
-    # states went out a lead-in of one period before its tick.
+    # Each applied report's arrival before the tick it was due at, as the world timed it (one
+    # stamped after it is late, even if the world found it queued); step 0's states went out
+    # a lead-in of one period before its tick.
     slack = record.input_slack_s
     due_s = np.full((len(slack), 1), DT_S)
     due_s[0] = 2 * DT_S
-    timed = (slack > -1e-3) & (slack < due_s)
+    timed = (slack >= 0) & (slack < due_s)
     assert (timed | missed).all(), np.argwhere(~(timed | missed))
 
 

@@ -107,8 +107,10 @@ def report(k: int, robot: int, generations: int, *, final: bool, v: float = 0.1)
     )
 
 
-def arrive(world: World, sent: StepReport, at_s: float, *, step: int) -> None:
-    world._handle(("data", sent.robot, (encode_report(sent), at_s)), step=step)
+def arrive(
+    world: World, sent: StepReport, at_s: float, *, step: int, deadline: float | None = None
+) -> None:
+    world._handle(("data", sent.robot, (encode_report(sent), at_s)), step=step, deadline=deadline)
 
 
 def test_the_world_applies_the_final_report_in_place_of_the_first() -> None:
@@ -152,6 +154,29 @@ def test_a_refinement_after_the_tick_is_ignored_and_not_counted_as_a_late_input(
     assert int(late.sum()) == 1 and world.late_reports == 3
     assert world.drops.bad == 0
     assert world.record().refinement_late[0].tolist() == [True, False, False]
+
+
+def test_a_report_stamped_after_the_deadline_is_late_though_the_world_found_it_queued() -> None:
+    """A world thread that wakes late (a stall) finds reports queued that came after the tick:
+    they are late, as if they had come after its wait; one a microsecond before is in time."""
+    world = world_of()
+    world.reports, world.received, world.refined = {}, {}, set()
+    tick = time.perf_counter()
+    deadline = tick + 0.2
+    arrive(world, report(0, 0, 100, final=True), deadline + 0.005, step=0, deadline=deadline)
+    arrive(world, report(0, 1, 20, final=False), tick + 0.10, step=0, deadline=deadline)
+    arrive(world, report(0, 1, 60, final=True), deadline + 0.002, step=0, deadline=deadline)
+    arrive(world, report(0, 2, 100, final=True), deadline - 1e-6, step=0, deadline=deadline)
+    world._apply(0, deadline)
+    per_step = world.per_step
+    assert per_step["input_missing"][0].tolist() == [True, False, False]
+    assert per_step["refinement_late"][0].tolist() == [False, True, False]
+    assert per_step["generations"][0].tolist() == [0, 20, 100]
+    assert world.late_reports == 1 and world.drops.bad == 0
+    assert world.input_slack_s[0, 1:].tolist() == pytest.approx([0.10, 1e-6], abs=1e-9)
+    # Its refinement, if it comes in the next step, is not counted twice.
+    arrive(world, report(0, 0, 100, final=True), deadline + 0.01, step=1)
+    assert world.late_reports == 1
 
 
 def test_a_world_waits_for_the_final_report_of_a_robot_that_refines() -> None:

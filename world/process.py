@@ -299,7 +299,7 @@ class World:
             event = self.inbox.get(self.stop, deadline)
             if event is None:
                 return
-            self._handle(event, step=k)
+            self._handle(event, step=k, deadline=deadline)
 
     def _apply(self, k: int, deadline: float | None) -> None:
         per_step = self.per_step
@@ -337,7 +337,9 @@ class World:
                 return
             self._handle(event, step=self.scenario.step_count)  # all late now
 
-    def _handle(self, event: Event, *, step: int) -> None:
+    def _handle(self, event: Event, *, step: int, deadline: float | None = None) -> None:
+        """One event; a report of `step` stamped after `deadline` (realtime: the world's
+        thread woke late and found it queued) is late, as if it had come after the wait."""
         kind, tag, value = event
         if kind == "presence":
             left = self.presence.update(tag, value)
@@ -347,14 +349,20 @@ class World:
         robot: int = tag
         value, received_s = value
         source = self.keys.report(robot)
+        earlier = self.reports.get(robot)
         try:
             report = decode_report(value, robot=robot, limits=self.limits, step=step)
-            earlier = self.reports.get(robot)
             if earlier is not None and earlier.final:
                 raise WireError(f"a second report for step {step}")
+            if deadline is not None and received_s > deadline:
+                raise StaleStepError(
+                    f"report of step {step} came {1e3 * (received_s - deadline):.1f} ms after"
+                    " its tick",
+                    k=step,
+                )
         except WireError as exc:
             if isinstance(exc, StaleStepError):
-                self._count_late(robot, exc.k)
+                self._count_late(robot, exc.k, first_in_time=exc.k == step and earlier is not None)
             self.drops.drop(source, exc)
             return
         self.reports[robot] = report
@@ -363,9 +371,10 @@ class World:
         elif report.generations > earlier.generations:
             self.refined.add(robot)
 
-    def _count_late(self, robot: int, k: int) -> None:
+    def _count_late(self, robot: int, k: int, *, first_in_time: bool = False) -> None:
         late = (robot, k)
-        if late in self._unfinished:  # its input came in time; its refinement after the tick
+        if first_in_time or late in self._unfinished:
+            # Its input came in time; its refinement after the tick.
             self._unfinished.discard(late)
             self.per_step["refinement_late"][k, robot] = True
         elif late not in self._late:  # after its deadline, or from a robot that froze
