@@ -185,6 +185,7 @@ def test_sigkill_at_5_s_the_run_goes_on_and_the_robot_halts(tmp_path: Path) -> N
     # by construction ((N_j + mu_j) pi, a sum of wrapped differences) and exceeds pi in the
     # start's turns, so it is no test of divergence.
     after = np.abs(record.error_robot[killed:, others, :2])
+    print(f"killed at step {killed}; the others' e_j position part after it: max {after.max():.3f}")
     assert after.max() < 1.0, f"e_j position part after the kill: max {after.max():.3f}"
 
 
@@ -198,6 +199,7 @@ def test_sigkill_with_restart_rejoins_and_converges_again(tmp_path: Path) -> Non
     assert killed >= 24 and rejoined > killed, ("the kill left no trace", killed, rejoined)
     assert rejoined < 70, rejoined
     after = record.error[rejoined:]
+    print(f"no input at steps {killed}-{rejoined - 1}; after the rejoin e(t) min {after.min():.3f}")
     assert after.min() <= THRESHOLD, f"e(t) after the rejoin: min {after.min():.3f}"
 
 
