@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from world.runtime import (
+from world.runtime.session import (
     DEFAULT_ENDPOINT,
     EXIT_BAD_INPUT,
     StopFlag,
@@ -14,7 +14,7 @@ from world.runtime import (
     config_from_args,
     setup_logging,
 )
-from world.wire import KeySpace, WireError
+from world.runtime.wire import KeySpace, WireError
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -87,7 +87,10 @@ def main(argv: list[str] | None = None) -> int:
     except WireError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    from agents.process import AgentOptions, run_agent  # after the checks: bad input fails fast
+    from agents.runtime.process import (  # after the checks: bad input fails fast
+        AgentOptions,
+        run_agent,
+    )
 
     options = AgentOptions(
         mode=args.mode,

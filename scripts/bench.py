@@ -12,12 +12,12 @@ import time
 
 import numpy as np
 
-from agents.controller import robot_rng, solve_step
 from agents.inprocess import run_inprocess
-from agents.problem import step_problem
-from world.host_cpu import describe_shares, interval_shares_percent, read_cpu_times
-from world.scenario import Scenario, default_scenario, with_overrides
-from world.wire import Limits, decode_best, encode_best
+from agents.mpc.problem import step_problem
+from agents.mpc.solver import robot_rng, solve_step
+from world.model.scenario import Scenario, default_scenario, with_overrides
+from world.runtime.host_cpu import describe_shares, interval_shares_percent, read_cpu_times
+from world.runtime.wire import Limits, decode_best, encode_best
 
 
 def generation_us_single_robot(scenario: Scenario, steps: int = 20) -> float:

@@ -24,12 +24,12 @@ import zenoh
 from agents.inprocess import run_inprocess
 from scripts.cli import check_duration
 from scripts.launch import free_port
-from world.host_cpu import describe_shares, step_shares_percent
-from world.record import RunRecord
-from world.runtime import Presence, session_config
-from world.scenario import Scenario, default_scenario, with_overrides
-from world.spawn import child_environment
-from world.wire import KeySpace, WireError, decode_telemetry, new_run_id
+from world.model.record import RunRecord
+from world.model.scenario import Scenario, default_scenario, with_overrides
+from world.runtime.host_cpu import describe_shares, step_shares_percent
+from world.runtime.session import Presence, session_config
+from world.runtime.spawn import child_environment
+from world.runtime.wire import KeySpace, WireError, decode_telemetry, new_run_id
 
 
 def inprocess_wall_s(scenario: Scenario) -> float:

@@ -35,11 +35,11 @@ from typing import Any
 import numpy as np
 
 from scripts.cli import check_duration, fail, find_child
-from world.host_cpu import step_shares_percent
-from world.record import RunRecord
-from world.runtime import check_endpoint, check_lease
-from world.spawn import child_environment
-from world.wire import WireError
+from world.model.record import RunRecord
+from world.runtime.host_cpu import step_shares_percent
+from world.runtime.session import check_endpoint, check_lease
+from world.runtime.spawn import child_environment
+from world.runtime.wire import WireError
 
 
 def run(

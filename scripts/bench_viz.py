@@ -36,9 +36,9 @@ from scripts.launch import free_port
 from viz.live import LoggerProcess
 from viz.options import VizOptions
 from viz.sinks import wait_listening
-from world.record import MACHINE_FIELDS, RunRecord
-from world.scenario import default_scenario, with_overrides
-from world.telemetry import telemetry_from_record
+from world.model.record import MACHINE_FIELDS, RunRecord
+from world.model.scenario import default_scenario, with_overrides
+from world.model.steps import StepTelemetry
 
 RERUN = Path(rerun_cli.__file__).with_name("rerun")
 VIEWER_START_S = 30.0
@@ -95,9 +95,9 @@ def wall(duration_s: float, repeats: int) -> None:
         else:
             with LoggerProcess(scenario, options) as viz:
 
-                def on_step(k: int, states: np.ndarray, result: object) -> None:
-                    viz.on_step(k, states, result)  # type: ignore[arg-type]
-                    if kill is not None and k == kill_at:
+                def on_step(telemetry: StepTelemetry) -> None:
+                    viz.submit(telemetry)
+                    if kill is not None and telemetry.k == kill_at:
                         kill()
 
                 record = run_inprocess(scenario, on_step=on_step)
@@ -160,7 +160,7 @@ def memory(steps: int, rate_hz: float, stop_at: int) -> None:
             for k in range(steps):
                 if k == stop_at:
                     os.killpg(viewer.pid, signal.SIGSTOP)
-                step = telemetry_from_record(base, k % len(base.inputs))
+                step = base.telemetry(k % len(base.inputs))
                 viz.submit(replace(step, k=k, t_s=k * 0.2))
                 if k % 200 == 0:
                     samples.append(rss_mb(viz.process.pid))

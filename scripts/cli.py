@@ -8,7 +8,7 @@ import time
 from pathlib import Path
 from typing import NoReturn, TextIO
 
-from world.scenario import (
+from world.model.scenario import (
     Scenario,
     ScenarioError,
     default_scenario,

@@ -26,15 +26,15 @@ from scripts.cli import (
     fail,
     scenario_from_args,
 )
-from world.convergence import (
+from world.model.convergence import (
     THRESHOLD,
     judge_run,
     scenario_reach_times,
     scenario_settled_max,
     scenario_windows,
 )
-from world.record import RunRecord
-from world.scenario import Scenario, ScenarioError, scenario_from_dict, scenario_from_json
+from world.model.record import RunRecord
+from world.model.scenario import Scenario, ScenarioError, scenario_from_dict, scenario_from_json
 
 
 @dataclass(frozen=True)

@@ -35,9 +35,11 @@ from scripts.cli import (
 )
 from viz.options import VizOptions, VizOptionsError, add_viz_arguments, logger_argv
 from viz.options import viz_options_from_args as parse_viz_options
-from world.host_cpu import describe_shares, step_shares_percent
-from world.record import RunRecord
-from world.runtime import (
+from world.model.record import RunRecord
+from world.model.scenario import Scenario, ScenarioError, check_faults
+from world.model.steps import StepTelemetry
+from world.runtime.host_cpu import describe_shares, step_shares_percent
+from world.runtime.session import (
     DEFAULT_LEASE_S,
     DEFAULT_PREFIX,
     EXIT_FAILED,
@@ -51,9 +53,8 @@ from world.runtime import (
     check_lease,
     session_config,
 )
-from world.scenario import Scenario, ScenarioError, check_faults
-from world.spawn import child_environment
-from world.wire import KeySpace, Limits, WireError, decode_telemetry, new_run_id
+from world.runtime.spawn import child_environment
+from world.runtime.wire import KeySpace, Limits, WireError, decode_telemetry, new_run_id
 
 # SIGINT/SIGTERM to the launcher: every process gone within this, SIGKILL after it.
 STOP_GRACE_S = 4.5
@@ -325,10 +326,10 @@ def run_local(scenario: Scenario, out: Path, viz: VizOptions | None = None) -> i
             else None
         )
 
-        def on_step(k: int, states: np.ndarray, result: object) -> None:
-            progress.update(k + 1)
+        def on_step(telemetry: StepTelemetry) -> None:
+            progress.update(telemetry.k + 1)
             if logger is not None:
-                logger.on_step(k, states, result)  # type: ignore[arg-type]
+                logger.submit(telemetry)
 
         start = time.perf_counter()
         try:
@@ -399,7 +400,7 @@ class Network:
 def compile_kernels(scenario: Scenario) -> None:
     """Compile the optimiser's numba kernels once, into their on-disk cache, before M agents
     would each compile them at once (on a fresh checkout that is tens of CPU seconds each)."""
-    from agents.process import warm_up
+    from agents.runtime.process import warm_up
 
     start = time.perf_counter()
     warm_up(scenario, 0)

@@ -22,9 +22,9 @@ from pathlib import Path
 import numpy as np
 
 from scripts.cli import fail
-from world.scenario import default_scenario, with_overrides
-from world.spawn import PROJECT_ROOT as ROOT
-from world.spawn import child_environment
+from world.model.scenario import default_scenario, with_overrides
+from world.runtime.spawn import PROJECT_ROOT as ROOT
+from world.runtime.spawn import child_environment
 
 DEFAULT_OUT = ROOT / "viz" / "screenshot.png"
 DEFAULT_TOOL = ROOT.parent / "shared" / "tools" / "screenshot-rrd"

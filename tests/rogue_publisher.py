@@ -22,9 +22,9 @@ import msgpack
 import numpy as np
 import zenoh
 
-from world.runtime import Presence, session_config
-from world.scenario import Scenario, scenario_from_json
-from world.wire import (
+from world.model.scenario import Scenario, scenario_from_json
+from world.runtime.session import Presence, session_config
+from world.runtime.wire import (
     SCHEMA_VERSION,
     KeySpace,
     StepReport,

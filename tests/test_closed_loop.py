@@ -9,11 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agents.ccpso import box, init_swarm, run_generation
-from agents.controller import robot_rng
 from agents.inprocess import run_inprocess
-from agents.kernels import pso_move
-from agents.problem import (
+from agents.mpc.ccpso import init_swarm, run_generation
+from agents.mpc.kernels import pso_move
+from agents.mpc.problem import (
     neighbourhood,
     neighbourhood_numpy,
     plan_costs,
@@ -21,10 +20,11 @@ from agents.problem import (
     repair_and_cost,
     step_problem,
 )
-from agents.repair import repair_plans
-from world.errors import error_norm, performance_index, robot_errors
-from world.record import MACHINE_FIELDS, RunRecord
-from world.scenario import Scenario, default_scenario, scenario_from_dict
+from agents.mpc.repair import repair_plans
+from agents.mpc.solver import robot_rng
+from world.model.errors import error_norm, performance_index, robot_errors
+from world.model.record import MACHINE_FIELDS, RunRecord
+from world.model.scenario import Scenario, default_scenario, scenario_from_dict
 
 
 def small_scenario(robots: int = 3, duration_s: float = 2.0, **ccpso: object) -> Scenario:
@@ -135,7 +135,7 @@ def test_one_call_generation_equals_the_kernels_one_by_one(repair: bool) -> None
     uniform = np.stack([robot_rng(2, j).random((50, 10, 2)) for j in range(5)])
     fused = init_swarm(problem, uniform, None)
     steps = init_swarm(problem, uniform, None)
-    lower, upper = box(problem)
+    lower, upper = problem.bounds
     for generation in range(4):
         nbr_plans = rng.random((5, 2, 10, 2)) * (upper - lower) + lower
         pair = rng.random((5, 2, 50, 10, 2))

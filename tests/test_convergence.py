@@ -7,8 +7,8 @@ import multiprocessing
 import pytest
 
 from agents.inprocess import run_inprocess
-from world.convergence import THRESHOLD, judge_run
-from world.scenario import default_scenario, with_overrides
+from world.model.convergence import THRESHOLD, judge_run
+from world.model.scenario import default_scenario, with_overrides
 
 SEEDS = (0, 1, 2, 3, 4)
 

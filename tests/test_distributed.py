@@ -22,9 +22,9 @@ import pytest
 
 from agents.inprocess import run_inprocess
 from scripts.cli import find_child
-from world.record import MACHINE_FIELDS, RunRecord
-from world.scenario import Scenario, load_scenario, with_overrides
-from world.spawn import child_environment
+from world.model.record import MACHINE_FIELDS, RunRecord
+from world.model.scenario import Scenario, load_scenario, with_overrides
+from world.runtime.spawn import child_environment
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = child_environment()

@@ -6,9 +6,9 @@ import math
 
 import numpy as np
 
-from world.errors import error_norm, performance_index, robot_errors
-from world.record import evaluate_states
-from world.scenario import Scenario, default_scenario
+from world.model.errors import error_norm, performance_index, robot_errors
+from world.model.record import evaluate_states
+from world.model.scenario import Scenario, default_scenario
 
 
 def _on_formation(scenario: Scenario, t_s: float) -> np.ndarray:

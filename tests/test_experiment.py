@@ -13,16 +13,16 @@ import numpy as np
 import pytest
 
 from scripts import experiment
-from world.convergence import (
+from world.model.convergence import (
     judge_error,
     judged_windows,
     reach_times,
     scenario_settled_max,
     scenario_windows,
 )
-from world.errors import error_norm, performance_index, robot_errors
-from world.record import RunRecord
-from world.scenario import default_scenario
+from world.model.errors import error_norm, performance_index, robot_errors
+from world.model.record import RunRecord
+from world.model.scenario import default_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = """\

@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 
 from tests.test_distributed import finish, free_port, group_gone, start
-from world.convergence import THRESHOLD
-from world.record import RunRecord
+from world.model.convergence import THRESHOLD
+from world.model.record import RunRecord
 
 SCENARIO = """
 [run]

@@ -10,7 +10,9 @@ import numpy as np
 
 from agents.inprocess import run_inprocess
 from scripts.launch import host_cpu_lines
-from world.host_cpu import (
+from world.model.record import RunRecord
+from world.model.scenario import default_scenario, with_overrides
+from world.runtime.host_cpu import (
     CpuTimes,
     cpu_shares,
     describe_shares,
@@ -18,8 +20,6 @@ from world.host_cpu import (
     read_cpu_times,
     step_shares_percent,
 )
-from world.record import RunRecord
-from world.scenario import default_scenario, with_overrides
 
 # The first lines of a real /proc/stat (2 CPUs): user nice system idle iowait irq softirq steal
 # guest guest_nice. Guest time is already counted in user and nice.

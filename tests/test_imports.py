@@ -9,20 +9,21 @@ from pathlib import Path
 
 import pytest
 
-from world.spawn import child_environment
+from world.runtime.spawn import child_environment
 
 ROOT = Path(__file__).resolve().parents[1]
 MATH_MODULES = [
-    "world.model",
-    "world.errors",
-    "world.scenario",
-    "world.reference",
-    "world.record",
-    "world.plant",
-    "agents.problem",
-    "agents.repair",
-    "agents.ccpso",
-    "agents.controller",
+    "world.model.unicycle",
+    "world.model.errors",
+    "world.model.scenario",
+    "world.model.reference",
+    "world.model.record",
+    "world.model.plant",
+    "agents.mpc.problem",
+    "agents.mpc.repair",
+    "agents.mpc.ccpso",
+    "agents.mpc.solver",
+    "agents.mpc.sqp",
     "agents.inprocess",
 ]
 

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from world.model import predict_states, step_euler, step_exact, wrap_angle
+from world.model.unicycle import predict_states, step_euler, step_exact, wrap_angle
 
 
 def test_exact_plant_closes_a_circle() -> None:

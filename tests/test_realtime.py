@@ -18,7 +18,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from agents.process import AgentOptions, Mailbox
+from agents.runtime.process import AgentOptions, Mailbox
 from scripts.cli import find_child
 from tests.test_distributed import (
     Stderr,
@@ -29,11 +29,11 @@ from tests.test_distributed import (
 )
 from tests.test_viz import read_rrd, verify
 from viz import recording as rec
-from world.convergence import THRESHOLD
-from world.record import RunRecord
-from world.runtime import Inbox, Presence, StopFlag, freeze_heap
-from world.scenario import default_scenario
-from world.wire import DropCounter, KeySpace, encode_best, encode_state, new_run_id
+from world.model.convergence import THRESHOLD
+from world.model.record import RunRecord
+from world.model.scenario import default_scenario
+from world.runtime.session import Inbox, Presence, StopFlag, freeze_heap
+from world.runtime.wire import DropCounter, KeySpace, encode_best, encode_state, new_run_id
 
 SMALL_RT = """
 [run]

@@ -15,10 +15,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agents.controller import StepSearch, robot_rng, solve_step
 from agents.inprocess import batch_exchange, run_inprocess
-from agents.problem import step_problem
-from agents.process import REFINE_MARGIN_S, AgentOptions, GenerationClock
+from agents.mpc.ccpso import CcpsoSearch
+from agents.mpc.problem import step_problem
+from agents.mpc.solver import robot_rng, solve_step
+from agents.runtime.process import REFINE_MARGIN_S, AgentOptions, GenerationClock
 from tests.test_closed_loop import small_scenario
 from tests.test_realtime import (
     BUDGET_S,
@@ -29,11 +30,11 @@ from tests.test_realtime import (
     run_to_the_end,
     timed_round,
 )
-from world.process import World
-from world.record import RunRecord
-from world.runtime import StopFlag
-from world.scenario import default_scenario
-from world.wire import KeySpace, StepReport, encode_report, new_run_id
+from world.model.record import RunRecord
+from world.model.scenario import default_scenario
+from world.runtime.process import World
+from world.runtime.session import StopFlag
+from world.runtime.wire import KeySpace, StepReport, encode_report, new_run_id
 
 
 def search_of(scenario, robots):
@@ -50,7 +51,7 @@ def test_a_search_stopped_and_resumed_is_the_search_run_through() -> None:
     scenario = small_scenario(robots=3)
     robots = (0, 1, 2)
     whole = solve_step(scenario, *search_of(scenario, robots))
-    search = StepSearch(scenario, *search_of(scenario, robots))
+    search = CcpsoSearch(scenario, *search_of(scenario, robots))
     search.run(lambda generation: generation > 6)
     first = search.result()
     first_plan = first.plan.copy()
@@ -125,12 +126,12 @@ def test_the_world_applies_the_final_report_in_place_of_the_first() -> None:
     arrive(world, report(0, 1, 100, final=True), tick + 0.13, step=0)  # a second final one
     assert world.drops.bad == 1
     world._apply(0, tick + 0.2)
-    per_step = world.per_step
-    assert world.inputs[0, :, 0].tolist() == pytest.approx([0.2, 0.1, 0.3])
-    assert per_step["generations"][0].tolist() == [35, 100, 15]
-    assert per_step["refined"][0].tolist() == [True, False, False]
+    rows = world.loop.rows
+    assert world.loop.inputs[0, :, 0].tolist() == pytest.approx([0.2, 0.1, 0.3])
+    assert rows["generations"][0].tolist() == [35, 100, 15]
+    assert rows["refined"][0].tolist() == [True, False, False]
     # The input slack is the first report's: the one that was safe.
-    assert world.input_slack_s[0].tolist() == pytest.approx([0.10, 0.08, 0.09])
+    assert world.loop.rows["input_slack_s"][0].tolist() == pytest.approx([0.10, 0.08, 0.09])
 
 
 def test_a_refinement_after_the_tick_is_ignored_and_not_counted_as_a_late_input() -> None:
@@ -143,9 +144,9 @@ def test_a_refinement_after_the_tick_is_ignored_and_not_counted_as_a_late_input(
     world._apply(0, tick + 0.2)
     arrive(world, report(0, 0, 40, final=True), tick + 0.21, step=1)  # its refinement, late
     arrive(world, report(0, 1, 100, final=True), tick + 0.21, step=1)  # late, and not one
-    late = world.per_step["refinement_late"]
+    late = world.loop.rows["refinement_late"]
     assert late[0].tolist() == [True, False, False] and world.late_reports == 1
-    assert world.per_step["generations"][0, 0] == 20 and not world.per_step["refined"][0, 0]
+    assert world.loop.rows["generations"][0, 0] == 20 and not world.loop.rows["refined"][0, 0]
     # A robot-step late as a whole counts once, its first and its final report alike; after
     # the run (the agents leaving), a report of any step is late.
     arrive(world, report(0, 2, 10, final=False), tick + 0.22, step=1)
@@ -168,12 +169,12 @@ def test_a_report_stamped_after_the_deadline_is_late_though_the_world_found_it_q
     arrive(world, report(0, 1, 60, final=True), deadline + 0.002, step=0, deadline=deadline)
     arrive(world, report(0, 2, 100, final=True), deadline - 1e-6, step=0, deadline=deadline)
     world._apply(0, deadline)
-    per_step = world.per_step
-    assert per_step["input_missing"][0].tolist() == [True, False, False]
-    assert per_step["refinement_late"][0].tolist() == [False, True, False]
-    assert per_step["generations"][0].tolist() == [0, 20, 100]
+    rows = world.loop.rows
+    assert rows["input_missing"][0].tolist() == [True, False, False]
+    assert rows["refinement_late"][0].tolist() == [False, True, False]
+    assert rows["generations"][0].tolist() == [0, 20, 100]
     assert world.late_reports == 1 and world.drops.bad == 0
-    assert world.input_slack_s[0, 1:].tolist() == pytest.approx([0.10, 1e-6], abs=1e-9)
+    assert world.loop.rows["input_slack_s"][0, 1:].tolist() == pytest.approx([0.10, 1e-6], abs=1e-9)
     # Its refinement, if it comes in the next step, is not counted twice.
     arrive(world, report(0, 0, 100, final=True), deadline + 0.01, step=1)
     assert world.late_reports == 1

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from agents.repair import repair_plans, repair_plans_numpy
+from agents.mpc.repair import repair_plans, repair_plans_numpy
 
 DT_S = 0.2
 OMEGA_MAX = math.pi / 2

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from world.scenario import (
+from world.model.scenario import (
     PAPER_SCENARIO_FILE,
     Scenario,
     ScenarioError,

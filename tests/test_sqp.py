@@ -8,10 +8,10 @@ from dataclasses import fields
 import numpy as np
 import pytest
 
-from agents.ccpso import shifted_plan
 from agents.inprocess import batch_exchange, run_inprocess
-from agents.problem import neighbourhood, plan_costs, step_problem, terminal_lateral_error
-from agents.sqp import (
+from agents.mpc.problem import neighbourhood, plan_costs, step_problem, terminal_lateral_error
+from agents.mpc.solver import shifted_plan, solve_step
+from agents.mpc.sqp import (
     FEASIBLE_TOL,
     MAX_ITERATIONS,
     _openblas_thread_controls,
@@ -20,10 +20,9 @@ from agents.sqp import (
     robot_arrays,
     robot_neighbourhood,
     robot_problem,
-    solve_step_sqp,
 )
-from world.record import RunRecord
-from world.scenario import Scenario, default_scenario, scenario_from_dict
+from world.model.record import RunRecord
+from world.model.scenario import Scenario, default_scenario, scenario_from_dict
 
 
 def scenario_with(**tables: dict[str, object]) -> Scenario:
@@ -92,7 +91,7 @@ def test_finds_the_known_optimum_when_the_formation_is_already_held() -> None:
         return cruise
 
     start = random_box_plans(np.random.default_rng(3), (5, 10))
-    result = solve_step_sqp(scenario, problem, start, exchange)
+    result = solve_step(scenario, problem, start, [], exchange, optimizer="sqp")
     np.testing.assert_allclose(result.plan[..., 0], 0.1, atol=2e-3)
     np.testing.assert_allclose(result.plan[..., 1], 0.0, atol=2e-2)
     assert np.all(result.cost < 1e-6)
@@ -107,9 +106,8 @@ def test_one_batch_equals_one_robot_at_a_time() -> None:
     previous = random_box_plans(rng, (5, 10))
     nbr_index, nbr_weight = scenario.neighbor_table()
     exchange = batch_exchange(nbr_index, nbr_weight)
-    batch = solve_step_sqp(
-        scenario, step_problem(scenario, 3, states, tuple(range(5))), previous, exchange
-    )
+    problem = step_problem(scenario, 3, states, tuple(range(5)))
+    batch = solve_step(scenario, problem, previous, [], exchange, optimizer="sqp")
     opening_nbr = exchange(0, shifted_plan(previous))
     final_nbr = exchange(1, batch.plan)
     for j in range(5):
@@ -118,8 +116,9 @@ def test_one_batch_equals_one_robot_at_a_time() -> None:
         def agent_exchange(number: int, plans: np.ndarray, answers=answers) -> np.ndarray:
             return answers[number]
 
-        alone = solve_step_sqp(
-            scenario, step_problem(scenario, 3, states, (j,)), previous[j : j + 1], agent_exchange
+        problem = step_problem(scenario, 3, states, (j,))
+        alone = solve_step(
+            scenario, problem, previous[j : j + 1], [], agent_exchange, optimizer="sqp"
         )
         np.testing.assert_array_equal(alone.plan[0], batch.plan[j])
         np.testing.assert_array_equal(alone.terminal_residual[0], batch.terminal_residual[j])

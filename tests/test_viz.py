@@ -29,12 +29,12 @@ from viz.live import LoggerProcess
 from viz.options import VizOptions, VizOptionsError, logger_argv
 from viz.pipe import write_frame
 from viz.scene import step_scene
-from world.model import wrap_angle
-from world.record import MACHINE_FIELDS, RunRecord
-from world.scenario import Scenario, default_scenario, scenario_from_dict
-from world.spawn import child_environment
-from world.telemetry import telemetry_from_record
-from world.wire import encode_scenario, encode_telemetry
+from world.model.record import MACHINE_FIELDS, RunRecord
+from world.model.scenario import Scenario, default_scenario, scenario_from_dict
+from world.model.steps import StepTelemetry
+from world.model.unicycle import wrap_angle
+from world.runtime.spawn import child_environment
+from world.runtime.wire import encode_scenario, encode_telemetry
 
 ROOT = Path(__file__).resolve().parents[1]
 # The binary itself: the `rerun` script beside the interpreter runs it as a child, which a kill
@@ -155,7 +155,7 @@ def test_desired_points_satisfy_the_identity_of_equation_2() -> None:
     scenario = tiny_scenario(robots=4)
     rng = np.random.default_rng(7)
     record = run_inprocess(tiny_scenario(robots=4, duration_s=0.4))
-    telemetry = telemetry_from_record(record, 1)
+    telemetry = record.telemetry(1)
     states = rng.normal(size=(4, 3)) * [2.0, 2.0, 3.0]
     telemetry = type(telemetry)(**{**telemetry.__dict__, "states": states})
     scene = step_scene(scenario, telemetry)
@@ -186,7 +186,7 @@ def test_desired_points_satisfy_the_identity_of_equation_2() -> None:
 def test_scene_errors_are_the_records(tiny_record: RunRecord) -> None:
     scenario = tiny_record.resolved_scenario()
     for k in range(len(tiny_record.inputs)):
-        scene = step_scene(scenario, telemetry_from_record(tiny_record, k))
+        scene = step_scene(scenario, tiny_record.telemetry(k))
         assert scene.error == tiny_record.error[k]
         np.testing.assert_array_equal(scene.error_robot, tiny_record.error_robot[k])
 
@@ -278,7 +278,7 @@ def test_inprocess_run_records_every_entity_at_every_step(tmp_path: Path) -> Non
     scenario = tiny_scenario()
     out = tmp_path / "run.rrd"
     with LoggerProcess(scenario, VizOptions(save=out)) as viz:
-        record = run_inprocess(scenario, on_step=viz.on_step)
+        record = run_inprocess(scenario, on_step=viz.submit)
     assert viz.process.returncode == 0 and viz.dropped == 0
     entities = check_complete(out, scenario)
     np.testing.assert_array_equal(
@@ -391,10 +391,10 @@ def test_killing_the_viewer_mid_run_changes_nothing(tmp_path: Path) -> None:
         with LoggerProcess(scenario, options) as viz:
             waited_s = 0.0
 
-            def on_step(k: int, states: np.ndarray, result: object) -> None:
+            def on_step(telemetry: StepTelemetry) -> None:
                 nonlocal waited_s
-                viz.on_step(k, states, result)  # type: ignore[arg-type]
-                if k == 3:  # let the logger child start and connect, then kill its viewer
+                viz.submit(telemetry)
+                if telemetry.k == 3:  # let the logger child start and connect, then kill its viewer
                     start = time.perf_counter()
                     wait_until(lambda: viewer_connected(url), 30.0)
                     waited_s = time.perf_counter() - start
@@ -417,7 +417,7 @@ def test_a_viewer_that_never_answers_does_not_hold_up_the_run(tmp_path: Path) ->
     url = f"rerun+http://127.0.0.1:{free_port()}/proxy"  # nobody listens there
     start = time.perf_counter()
     viz = LoggerProcess(scenario, VizOptions(save=out, connect_viewer=url))
-    run_inprocess(scenario, on_step=viz.on_step)
+    run_inprocess(scenario, on_step=viz.submit)
     run_s = time.perf_counter() - start
     assert viz.close(timeout_s=30.0) == 1  # the file is fine; the viewer sink is reported
     assert run_s < 2.0
@@ -432,8 +432,7 @@ DRIVER = textwrap.dedent(
     from tests.test_viz import tiny_scenario
     from viz.live import LoggerProcess
     from viz.options import VizOptions
-    from world.record import RunRecord
-    from world.telemetry import telemetry_from_record
+    from world.model.record import RunRecord
 
     # A control loop as the logger sees it: a step every 30 ms (the steps of a short record),
     # for up to 60 s, so that the signal finds the loop running however late the test reads
@@ -443,7 +442,7 @@ DRIVER = textwrap.dedent(
     with LoggerProcess(scenario, VizOptions(save=Path(sys.argv[1]))) as viz:
         try:
             for k in range(scenario.step_count):
-                step = telemetry_from_record(record, k % len(record.inputs))
+                step = record.telemetry(k % len(record.inputs))
                 viz.submit(replace(step, k=k, t_s=k * scenario.run.dt_s))
                 print(k, flush=True)
                 time.sleep(0.03)
@@ -494,7 +493,7 @@ def test_sigterm_to_the_logger_closes_the_recording(tmp_path: Path, tiny_record:
     assert proc.stdin is not None and proc.stderr is not None
     write_frame(proc.stdin, encode_scenario(scenario, "t"))
     for k in range(4):
-        write_frame(proc.stdin, encode_telemetry(telemetry_from_record(tiny_record, k)))
+        write_frame(proc.stdin, encode_telemetry(tiny_record.telemetry(k)))
     proc.stdin.flush()
     assert proc.stderr.readline().startswith(b"viz: recording t: logging to file")
     time.sleep(1.0)  # it has the scenario; the steps behind it are read in milliseconds
@@ -514,8 +513,8 @@ def test_distributed_run_is_recorded_and_a_killed_viewer_changes_nothing(tmp_pat
     import zenoh
 
     from viz.options import viz_token_key
-    from world.runtime import session_config
-    from world.wire import KeySpace, decode_telemetry
+    from world.runtime.session import session_config
+    from world.runtime.wire import KeySpace, decode_telemetry
 
     scenario = tiny_scenario(duration_s=4.0)
     scenario_file = tmp_path / "scenario.json"

@@ -11,10 +11,10 @@ import msgpack
 import numpy as np
 import pytest
 
-from world.runtime import check_endpoint, session_config
-from world.scenario import scenario_from_dict
-from world.telemetry import StepTelemetry
-from world.wire import (
+from world.model.scenario import scenario_from_dict
+from world.model.steps import StepTelemetry
+from world.runtime.session import check_endpoint, session_config
+from world.runtime.wire import (
     _TELEMETRY_ARRAYS,
     DEFAULT_PREFIX,
     SCHEMA_VERSION,
@@ -526,7 +526,11 @@ def imported_after(statement: str) -> set[str]:
 
 
 def test_world_processes_import_no_agents_and_the_math_no_zenoh() -> None:
-    wired = imported_after("import world.process, world.wire, world.runtime, world.router")
+    wired = imported_after(
+        "import world.runtime.process, world.runtime.wire, world.runtime.session, world.router"
+    )
     assert not wired & {"agents", "viz", "rerun"}
-    math_only = imported_after("import world.model, world.plant, world.record, agents.controller")
+    math_only = imported_after(
+        "import world.model.unicycle, world.model.plant, world.model.record, agents.mpc.solver"
+    )
     assert "zenoh" not in math_only

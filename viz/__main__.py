@@ -18,7 +18,7 @@ from pathlib import Path
 
 from viz.options import VizOptionsError, add_viz_arguments, viz_options_from_args
 from viz.runner import Stop, fail, from_pipe, replay
-from world.wire import DEFAULT_PREFIX
+from world.runtime.wire import DEFAULT_PREFIX
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -7,8 +7,8 @@ import rerun.blueprint as rrb
 
 from viz import recording as rec
 from viz.scene import world_bounds_m
-from world.record import evaluate_states
-from world.scenario import Scenario
+from world.model.record import evaluate_states
+from world.model.scenario import Scenario
 
 CLOSE_UP_TRAIL_S = 5.0
 

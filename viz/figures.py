@@ -9,8 +9,8 @@ import numpy as np
 from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 
-from world.convergence import THRESHOLD
-from world.record import RunRecord
+from world.model.convergence import THRESHOLD
+from world.model.record import RunRecord
 
 # Errors are plotted on a log axis; e(t) of an exactly formed run would be 0.
 _LOG_FLOOR = 1e-5

@@ -20,71 +20,24 @@ import subprocess
 import sys
 import threading
 from types import TracebackType
-from typing import Protocol
-
-import numpy as np
 
 from viz.options import VizOptions
 from viz.pipe import write_frame
-from world.scenario import Scenario
-from world.spawn import child_environment
-from world.telemetry import StepTelemetry
-from world.wire import encode_scenario, encode_telemetry
+from world.model.scenario import Scenario
+from world.model.steps import StepTelemetry
+from world.runtime.spawn import child_environment
+from world.runtime.wire import encode_scenario, encode_telemetry
 
 log = logging.getLogger("viz")
 MAX_PENDING_STEPS = 2_000
 _END = object()
 
 
-class StepResultLike(Protocol):
-    """What agents.ccpso.StepResult carries (viz does not import agents): arrays over robots."""
-
-    plan: np.ndarray
-    generations: np.ndarray
-    repaired: np.ndarray
-    terminal_residual: np.ndarray
-    opening_residual: np.ndarray
-    cost_history: np.ndarray
-
-
-def telemetry_from_result(
-    k: int, t_s: float, states: np.ndarray, result: StepResultLike, generations: int
-) -> StepTelemetry:
-    """Step k of an in-process run: states (M, 3) at t_k, and the step's solver result.
-
-    cost_history is NaN-padded or cut to (M, generations), the record's width. In-process
-    there are no deadlines, missing inputs or stale bests; compute time is not reported per
-    robot to the observer, so it is zero here (the record has it).
-    """
-    robots = len(states)
-    plan = np.array(result.plan, dtype=float)
-    history = np.full((robots, generations), np.nan)
-    width = min(generations, np.shape(result.cost_history)[1])
-    history[:, :width] = np.asarray(result.cost_history, dtype=float)[:, :width]
-    return StepTelemetry(
-        k=k,
-        t_s=t_s,
-        states=np.array(states, dtype=float),
-        inputs=plan[:, 0].copy(),
-        plans=plan,
-        repaired=np.array(result.repaired, dtype=bool),
-        terminal_residual=np.array(result.terminal_residual, dtype=float),
-        opening_residual=np.array(result.opening_residual, dtype=float),
-        generations=np.array(result.generations, dtype=np.int64),
-        cost_history=history,
-        deadline_met=np.ones(robots, dtype=bool),
-        input_missing=np.zeros(robots, dtype=bool),
-        stale_bests=np.zeros(robots, dtype=np.int64),
-        refined=np.zeros(robots, dtype=bool),
-        compute_s=np.zeros(robots),
-    )
-
-
 class LoggerProcess:
     """The logger child of an in-process run; use as a context manager around the run.
 
-    on_step(k, states_after, result) has the signature of agents.inprocess.run_inprocess's
-    observer; submit(telemetry) takes a StepTelemetry directly. Neither ever blocks.
+    submit(telemetry) takes each step's StepTelemetry (run_inprocess's on_step observer); it
+    never blocks.
     """
 
     def __init__(
@@ -98,7 +51,6 @@ class LoggerProcess:
     ) -> None:
         self.scenario = scenario
         self.dropped = 0
-        self._states = np.array(scenario.initial, dtype=float)
         self._queue: queue.Queue[object] = queue.Queue(maxsize=max_pending_steps)
         env = child_environment()
         argv = [sys.executable, "-m", "viz", "--stdin", "--run-id", run_id]
@@ -123,13 +75,6 @@ class LoggerProcess:
             self._queue.put_nowait(telemetry)
         except queue.Full:
             self.dropped += 1
-
-    def on_step(self, k: int, states_after: np.ndarray, result: StepResultLike) -> None:
-        """The run_inprocess observer: step k's telemetry from the states before and the result."""
-        t_s = k * self.scenario.run.dt_s
-        generations = self.scenario.ccpso.generations
-        self.submit(telemetry_from_result(k, t_s, self._states, result, generations))
-        self._states = np.array(states_after, dtype=float)
 
     def close(self, timeout_s: float = 60.0) -> int | None:
         """End the pipe and wait for the child to close its sinks; its exit code (None: killed).

@@ -13,9 +13,9 @@ import rerun as rr
 
 from viz import style
 from viz.scene import graph_edges, reference_path, step_scene
-from world.plant import advance_plant
-from world.scenario import Scenario
-from world.telemetry import StepTelemetry
+from world.model.plant import advance_plant
+from world.model.scenario import Scenario
+from world.model.steps import StepTelemetry
 
 APPLICATION_ID = "ccmpc"
 TIMELINE_S = "sim_time"

@@ -16,8 +16,8 @@ from typing import Any, NoReturn
 from viz.options import VizOptions
 from viz.pipe import FrameError, read_frame
 from viz.scene import TelemetryError, check_telemetry
-from world.scenario import Scenario, ScenarioError, load_scenario, scenario_from_json
-from world.telemetry import StepTelemetry
+from world.model.scenario import Scenario, ScenarioError, load_scenario, scenario_from_json
+from world.model.steps import StepTelemetry
 
 EXIT_OK = 0
 EXIT_FAILED = 1
@@ -115,8 +115,7 @@ class Session:
 
 
 def replay(args: argparse.Namespace, options: VizOptions, stop: Stop) -> int:
-    from world.record import RunRecord
-    from world.telemetry import telemetry_from_record
+    from world.model.record import RunRecord
 
     try:
         record = RunRecord.load(args.record)
@@ -127,7 +126,7 @@ def replay(args: argparse.Namespace, options: VizOptions, stop: Stop) -> int:
     for k in range(len(record.inputs)):
         if stop:
             break
-        telemetry = telemetry_from_record(record, k)
+        telemetry = record.telemetry(k)
         # A replay waits for a slow file rather than drop steps.
         while not session.pipeline.wait_room(timeout_s=0.1) and not stop:
             pass
@@ -136,7 +135,7 @@ def replay(args: argparse.Namespace, options: VizOptions, stop: Stop) -> int:
 
 
 def from_pipe(args: argparse.Namespace, options: VizOptions, stop: Stop) -> int:
-    from world.wire import Limits, WireError, decode_scenario, decode_telemetry
+    from world.runtime.wire import Limits, WireError, decode_scenario, decode_telemetry
 
     run_id = args.run_id or "inprocess"
     frames: queue.SimpleQueue[bytes | Exception | None] = queue.SimpleQueue()

@@ -9,10 +9,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from world.errors import desired_points, error_norm, robot_errors
-from world.model import predict_states
-from world.scenario import Scenario
-from world.telemetry import StepTelemetry
+from world.model.errors import desired_points, error_norm, robot_errors
+from world.model.scenario import Scenario
+from world.model.steps import StepTelemetry
+from world.model.unicycle import predict_states
 
 
 class TelemetryError(ValueError):

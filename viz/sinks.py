@@ -25,8 +25,8 @@ import rerun as rr
 from viz.blueprint import default_blueprint
 from viz.options import VizOptions
 from viz.recording import FILE_SEND_INTERVAL_S, RunLogger, new_stream
-from world.scenario import Scenario
-from world.telemetry import StepTelemetry
+from world.model.scenario import Scenario
+from world.model.steps import StepTelemetry
 
 log = logging.getLogger("viz")
 

@@ -28,9 +28,9 @@ from viz.runner import (
     fail,
     read_scenario_file,
 )
-from world.runtime import Inbox, Presence, closing, config_from_args, open_session
-from world.scenario import Scenario
-from world.wire import (
+from world.model.scenario import Scenario
+from world.runtime.session import Inbox, Presence, closing, config_from_args, open_session
+from world.runtime.wire import (
     DropCounter,
     KeySpace,
     Limits,

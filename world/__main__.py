@@ -7,8 +7,16 @@ import sys
 from pathlib import Path
 from typing import NoReturn
 
-from world.process import MODES, run_world
-from world.runtime import (
+from world.model.scenario import (
+    Scenario,
+    ScenarioError,
+    default_scenario,
+    load_scenario,
+    scenario_from_json,
+    with_overrides,
+)
+from world.runtime.process import MODES, run_world
+from world.runtime.session import (
     DEFAULT_ENDPOINT,
     EXIT_BAD_INPUT,
     StopFlag,
@@ -18,15 +26,7 @@ from world.runtime import (
     config_from_args,
     setup_logging,
 )
-from world.scenario import (
-    Scenario,
-    ScenarioError,
-    default_scenario,
-    load_scenario,
-    scenario_from_json,
-    with_overrides,
-)
-from world.wire import KeySpace, WireError
+from world.runtime.wire import KeySpace, WireError
 
 
 def build_parser() -> argparse.ArgumentParser:

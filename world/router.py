@@ -12,7 +12,7 @@ import time
 
 import zenoh
 
-from world.runtime import (
+from world.runtime.session import (
     DEFAULT_ENDPOINT,
     EXIT_BAD_INPUT,
     EXIT_FAILED,
@@ -21,7 +21,7 @@ from world.runtime import (
     open_session,
     session_config,
 )
-from world.wire import WireError
+from world.runtime.wire import WireError
 
 
 def main(argv: list[str] | None = None) -> int:

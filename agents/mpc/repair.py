@@ -10,8 +10,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agents.kernels import repair_batch
-from world.model import predict_euler, wrap_angle
+from agents.mpc.kernels import repair_batch
+from world.model.unicycle import predict_euler, wrap_angle
 
 AT_TARGET_M = 1e-9
 

@@ -29,8 +29,15 @@ from typing import Any, Protocol
 import msgpack
 import numpy as np
 
-from world.scenario import Scenario, ScenarioError, scenario_from_json
-from world.telemetry import StepTelemetry
+from world.model.scenario import Scenario, ScenarioError, scenario_from_json
+from world.model.steps import (
+    LIVE_FIELDS,
+    REPORTED_FIELDS,
+    StepField,
+    StepReport,
+    StepTelemetry,
+    field_shape,
+)
 
 SCHEMA_VERSION = 1
 DEFAULT_PREFIX = f"ccmpc/v{SCHEMA_VERSION}"
@@ -202,11 +209,12 @@ class Limits:
     @functools.cached_property
     def _caps(self) -> dict[str, int]:
         n, m, h = self.horizon_steps, self.robots, max(self.generations, MAX_HISTORY)
+        live = sum(math.prod(field_shape(f, self.generations)) for f in LIVE_FIELDS)
         floats = {
             "state": 3 + m,  # and the roster, (M,) bool
             "best": 2 * n,
             "report": 2 + 2 * n + h,
-            "telemetry": m * (3 + 2 + 2 * n + 5 + self.generations),
+            "telemetry": m * (3 + 2 + 2 * n + live),
         }
         return {kind: 2 * _HEADER_BYTES + 8 * count for kind, count in floats.items()}
 
@@ -266,36 +274,6 @@ class BestMessage:
     number: int
     robot: int
     plan: np.ndarray
-
-
-@dataclass(frozen=True)
-class StepReport:
-    """What robot `robot` sends the world for step k: its input and the record's fields.
-
-    input: (2,) [v_mps, omega_radps] to apply over [t_k, t_k + dt); plan: (N, 2) final plan;
-    cost_history: (H,) global-best cost per generation (NaN past the last); compute_s: wall time
-    of the step's optimisation; dropped_messages: bad or stale payloads this agent has dropped
-    so far; final: False for a realtime agent's report at its safe stop when it goes on
-    refining: a later report of the same step, in by the tick, replaces it (the final one).
-    """
-
-    k: int
-    robot: int
-    input: np.ndarray
-    plan: np.ndarray
-    repaired: bool
-    terminal_residual: float
-    opening_residual: float
-    generations: int
-    cost: float
-    cost_history: np.ndarray
-    compute_s: float
-    deadline_met: bool = True
-    stale_bests: int = 0
-    dropped_messages: int = 0
-    injected_drops: int = 0
-    injected_delays: int = 0
-    final: bool = True
 
 
 def encode_state(
@@ -452,100 +430,72 @@ def _canonical_best(
     return BestMessage(k, number, robot, plan)
 
 
-_REPORT_FIELDS = (
-    "k",
-    "sender",
-    "input",
-    "plan",
-    "repaired",
-    "terminal_residual",
-    "opening_residual",
-    "generations",
-    "cost",
-    "cost_history",
-    "compute_s",
-    "deadline_met",
-    "stale_bests",
-    "dropped_messages",
-    "injected_drops",
-    "injected_delays",
-    "final",
-)
+# A report's fields besides the table's: the protocol's and the agent's running counters.
+_REPORT_HEAD = ("k", "sender", "input", "plan")
+_REPORT_COUNTERS = ("dropped_messages", "injected_drops", "injected_delays")
+_REPORT_KEYS = (*_REPORT_HEAD, *(f.name for f in REPORTED_FIELDS), *_REPORT_COUNTERS, "final")
 
 
 def encode_report(report: StepReport) -> bytes:
-    return _pack(
-        {
-            "kind": "report",
-            "k": report.k,
-            "sender": report.robot,
-            "input": pack_array(report.input),
-            "plan": pack_array(report.plan),
-            "repaired": bool(report.repaired),
-            "terminal_residual": float(report.terminal_residual),
-            "opening_residual": float(report.opening_residual),
-            "generations": int(report.generations),
-            "cost": float(report.cost),
-            "cost_history": pack_array(report.cost_history),
-            "compute_s": float(report.compute_s),
-            "deadline_met": bool(report.deadline_met),
-            "stale_bests": int(report.stale_bests),
-            "dropped_messages": int(report.dropped_messages),
-            "injected_drops": int(report.injected_drops),
-            "injected_delays": int(report.injected_delays),
-            "final": bool(report.final),
-        }
-    )
+    msg: dict[str, Any] = {
+        "kind": "report",
+        "k": report.k,
+        "sender": report.robot,
+        "input": pack_array(report.input),
+        "plan": pack_array(report.plan),
+    }
+    for f in REPORTED_FIELDS:
+        msg[f.name] = _pack_value(f, getattr(report, f.name))
+    for name in _REPORT_COUNTERS:
+        msg[name] = int(getattr(report, name))
+    msg["final"] = bool(report.final)
+    return _pack(msg)
 
 
 def decode_report(payload: Payload, *, robot: int, limits: Limits, step: int) -> StepReport:
     """The report on robot `robot`'s input key, which must be for `step`."""
-    msg = _open(payload, "report", _REPORT_FIELDS, limits.max_bytes("report"))
+    msg = _open(payload, "report", _REPORT_KEYS, limits.max_bytes("report"))
     _sender(msg, robot)
     k = _step(msg, limits.steps - 1, step)
     applied = unpack_array(msg["input"], "input", "<f8", (2,))
     _check_plan(applied, limits, "input")
     plan = unpack_array(msg["plan"], "plan", "<f8", (limits.horizon_steps, 2))
     _check_plan(plan, limits, "plan")
-    history = unpack_array(msg["cost_history"], "cost_history", "<f8", (None,), MAX_HISTORY)
-    if (history[~np.isnan(history)] < 0).any():  # NaN marks generations not run
-        raise WireError("cost_history: costs must be >= 0 (or NaN past the last generation)")
     return StepReport(
         k=k,
         robot=robot,
         input=applied,
         plan=plan,
-        repaired=_bool(msg, "repaired"),
-        terminal_residual=_float(msg, "terminal_residual", 0.0),
-        opening_residual=_float(msg, "opening_residual", 0.0),
-        generations=_int(msg, "generations", 0, max(limits.generations, MAX_HISTORY)),
-        cost=_float(msg, "cost", 0.0, allow_inf=True),
-        cost_history=history,
-        compute_s=_float(msg, "compute_s", 0.0),
-        deadline_met=_bool(msg, "deadline_met"),
-        stale_bests=_int(msg, "stale_bests", 0, 1 << 40),
-        dropped_messages=_int(msg, "dropped_messages", 0, 1 << 62),
-        injected_drops=_int(msg, "injected_drops", 0, 1 << 62),
-        injected_delays=_int(msg, "injected_delays", 0, 1 << 62),
+        **{f.name: _unpack_value(f, msg, limits) for f in REPORTED_FIELDS},
+        **{name: _int(msg, name, 0, 1 << 62) for name in _REPORT_COUNTERS},
         final=_bool(msg, "final"),
     )
 
 
-_TELEMETRY_ARRAYS: dict[str, str] = {
-    "states": "<f8",
-    "inputs": "<f8",
-    "plans": "<f8",
-    "repaired": "|b1",
-    "terminal_residual": "<f8",
-    "opening_residual": "<f8",
-    "generations": "<i8",
-    "cost_history": "<f8",
-    "deadline_met": "|b1",
-    "input_missing": "|b1",
-    "stale_bests": "<i8",
-    "refined": "|b1",
-    "compute_s": "<f8",
-}
+def _pack_value(field: StepField, value: Any) -> Any:
+    """A report's value of a table field: a msgpack scalar, or an array map when shaped."""
+    if field.shape:
+        return pack_array(np.asarray(value, dtype=field.dtype))
+    return {"|b1": bool, "<i8": int, "<f8": float}[field.dtype](value)
+
+
+def _unpack_value(field: StepField, msg: dict[str, Any], limits: Limits) -> Any:
+    """A report's value of a table field, checked by the field's dtype and bounds; a per
+    generation array may have any length up to MAX_HISTORY, NaN past the last generation."""
+    name = field.name
+    if field.shape:
+        values = unpack_array(msg[name], name, field.dtype, (None,), MAX_HISTORY)
+        if (values[~np.isnan(values)] < field.low).any():
+            raise WireError(
+                f"{name}: values must be >= {field.low:g} (or NaN past the last generation)"
+            )
+        return values
+    if field.dtype == "|b1":
+        return _bool(msg, name)
+    if field.dtype == "<i8":
+        high = max(limits.generations, MAX_HISTORY) if field.high == "generations" else field.high
+        return _int(msg, name, int(field.low), int(high))
+    return _float(msg, name, field.low, allow_inf=field.allow_inf)
 
 
 def encode_telemetry(telemetry: StepTelemetry) -> bytes:
@@ -559,6 +509,15 @@ def encode_telemetry(telemetry: StepTelemetry) -> bytes:
     for name, dtype in _TELEMETRY_ARRAYS.items():
         msg[name] = pack_array(np.asarray(getattr(telemetry, name), dtype=dtype))
     return _pack(msg)
+
+
+# The telemetry's arrays: the loop's core ones, then the table's live fields.
+_TELEMETRY_ARRAYS: dict[str, str] = {
+    "states": "<f8",
+    "inputs": "<f8",
+    "plans": "<f8",
+    **{f.name: f.dtype for f in LIVE_FIELDS},
+}
 
 
 def decode_telemetry(
@@ -582,14 +541,16 @@ def decode_telemetry(
         "states": (m, 3),
         "inputs": (m, 2),
         "plans": (m, n, 2),
-        "cost_history": (m, gens),
+        **{f.name: (m, *field_shape(f, gens)) for f in LIVE_FIELDS},
     }
     arrays = {
-        name: unpack_array(msg[name], name, dtype, shapes.get(name, (m,)))
+        name: unpack_array(msg[name], name, dtype, shapes[name])
         for name, dtype in _TELEMETRY_ARRAYS.items()
     }
-    for name in ("states", "terminal_residual", "opening_residual", "compute_s"):
-        _finite(arrays[name], name)
+    _finite(arrays["states"], "states")
+    for f in LIVE_FIELDS:  # floats that have no NaN default must be finite
+        if f.dtype == "<f8" and not math.isnan(f.default):
+            _finite(arrays[f.name], f.name)
     if limits is not None:
         _check_plan(arrays["inputs"], limits, "inputs")
         _check_plan(arrays["plans"], limits, "plans")

@@ -1,7 +1,7 @@
 """Compiled hot path of CCPSO: repair and cost of every particle, one plan at a time.
 
-The same math as `agents.repair.repair_plans_numpy` and `agents.problem.plan_costs_numpy` (the
-vectorised numpy reference the tests hold these kernels to), written as scalar loops that numba
+The same math as `agents.mpc.repair.repair_plans_numpy` and `agents.mpc.problem.plan_costs_numpy`
+(the vectorised numpy reference the tests hold these kernels to), written as scalar loops that numba
 compiles: a generation of 50 particles costs tens of microseconds here instead of milliseconds,
 which is what makes 5 Hz with 100 generations possible for many robots on two cores.
 Each plan's numbers come from the same scalar instructions whatever the batch, so one robot

@@ -25,18 +25,20 @@ from dataclasses import dataclass
 import numpy as np
 import zenoh
 
-from agents.ccpso import StepResult
-from agents.controller import (
+from agents.mpc.ccpso import StepResult
+from agents.mpc.problem import step_problem
+from agents.mpc.solver import (
     Exchange,
-    StepSearch,
+    StepSolver,
     StepTiming,
     robot_rng,
-    solve_control_step,
     solve_step,
+    start_step,
 )
-from agents.problem import step_problem
-from world.plant import aged_plan
-from world.runtime import (
+from world.model.plant import aged_plan
+from world.model.scenario import Scenario
+from world.model.steps import StepReport, report_from_result
+from world.runtime.session import (
     EXIT_BAD_INPUT,
     EXIT_FAILED,
     EXIT_OK,
@@ -51,13 +53,11 @@ from world.runtime import (
     freeze_heap,
     open_session,
 )
-from world.scenario import Scenario
-from world.wire import (
+from world.runtime.wire import (
     DropCounter,
     KeySpace,
     Limits,
     StateMessage,
-    StepReport,
     WireError,
     decode_best,
     decode_scenario,
@@ -635,22 +635,16 @@ def _steps(
             if clock is not None:
                 clock.begin(mailbox.deadline, tick=mailbox.deadline + options.margin_s)
                 exchange, stop_early = clock.timed(exchange), clock.stop_early
-            search = None
-            if scenario.mpc.optimizer == "ccpso":  # one search, which may go on after the report
-                search = StepSearch(scenario, problem, previous, rngs, exchange, timing)
-                search.run(stop_early)
-                result = search.result()
-            else:
-                result = solve_control_step(
-                    scenario, problem, previous, rngs, exchange, timing=timing
-                )
+            search = start_step(scenario, problem, previous, rngs, exchange, timing=timing)
+            search.run(stop_early)  # one search, which may go on after the report
+            result = search.result()
         except ResyncError:
             log.warning("step %d abandoned: the world is at a later step", k)
             continue
         previous, previous_step = result.plan, k
         # Met: the report leaves before the world's tick (the deadline is margin_s ahead of it).
         met = mailbox.deadline is None or time.perf_counter() <= mailbox.deadline + options.margin_s
-        go_on = refine and search is not None and not search.complete and clock.can_refine()
+        go_on = refine and not search.complete and clock.can_refine()
         report = _report(
             k, robot, result, timing, mailbox, best_pub, deadline_met=met, final=not go_on
         )
@@ -667,7 +661,7 @@ def _steps(
         mailbox.next_step()
 
 
-def _refine(search: StepSearch, clock: GenerationClock, mailbox: Mailbox) -> StepResult | None:
+def _refine(search: StepSolver, clock: GenerationClock, mailbox: Mailbox) -> StepResult | None:
     """Go on with a step already reported until its generations are done or the tick is too
     near: the refined answer, or None if the world's next step came first.
 
@@ -782,21 +776,15 @@ def _report(
     deadline_met: bool,
     final: bool = True,
 ) -> StepReport:
-    return StepReport(
+    return report_from_result(
+        result,
+        0,
         k=k,
         robot=robot,
-        input=result.plan[0, 0],
-        plan=result.plan[0],
-        repaired=bool(result.repaired[0]),
-        terminal_residual=float(result.terminal_residual[0]),
-        opening_residual=float(result.opening_residual[0]),
-        generations=int(result.generations[0]),
-        cost=float(result.cost[0]),
-        cost_history=result.cost_history[0],
         compute_s=timing.compute_s,
-        dropped_messages=mailbox.drops.total,
         deadline_met=deadline_met,
         stale_bests=mailbox.stale,
+        dropped_messages=mailbox.drops.total,
         injected_drops=best_pub.drops,
         injected_delays=best_pub.delays,
         final=final,

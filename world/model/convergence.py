@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from world.scenario import Scenario
+from world.model.scenario import Scenario
 
 THRESHOLD = 0.05
 WINDOW_S = 5.0

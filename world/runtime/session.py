@@ -18,7 +18,7 @@ from typing import Any
 
 import zenoh
 
-from world.wire import DEFAULT_PREFIX, MAX_LEAD_IN_S, KeySpace, WireError
+from world.runtime.wire import DEFAULT_PREFIX, MAX_LEAD_IN_S, KeySpace, WireError
 
 EXIT_OK = 0
 EXIT_FAILED = 1

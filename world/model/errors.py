@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from world.model import wrap_angle
+from world.model.unicycle import wrap_angle
 
 
 def desired_points(

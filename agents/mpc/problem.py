@@ -12,10 +12,11 @@ from functools import cached_property
 
 import numpy as np
 
-from agents.kernels import cost_batch, neighbourhood_batch, repair_and_cost_batch
-from world.errors import desired_points, heading_error, rotate_into_robot
-from world.model import predict_euler
-from world.scenario import Scenario
+from agents.mpc.kernels import cost_batch, neighbourhood_batch, repair_and_cost_batch
+from world.model.errors import desired_points, heading_error, rotate_into_robot
+from world.model.scenario import Scenario
+from world.model.steps import StepResult
+from world.model.unicycle import predict_euler
 
 
 @dataclass(frozen=True)
@@ -248,3 +249,30 @@ def terminal_lateral_error(
     dx = nbh.desired[:, None, -1, 0] - x[..., -1]
     dy = nbh.desired[:, None, -1, 1] - y[..., -1]
     return gain * (-np.sin(theta[..., -1]) * dx + np.cos(theta[..., -1]) * dy)
+
+
+def finish_step(
+    problem: StepProblem,
+    plan: np.ndarray,
+    opening_plan: np.ndarray,
+    nbr_plans: np.ndarray,
+    generations: int | np.ndarray,
+    repaired: np.ndarray,
+    cost_history: np.ndarray,
+) -> StepResult:
+    """The step's answer for plan (B, N, 2), judged against the neighbours' final bests.
+
+    generations: the generations run, or (B,) one count per robot (SQP: its iterations)."""
+    nbh: Neighbourhood = neighbourhood(problem, nbr_plans)
+    both = np.stack([plan, opening_plan], axis=1)
+    residual = np.abs(terminal_lateral_error(problem, nbh, both))
+    cost = plan_costs(problem, nbh, plan[:, None])[:, 0]
+    return StepResult(
+        plan=plan,
+        cost=cost,
+        generations=np.full(len(plan), generations),
+        repaired=repaired,
+        terminal_residual=residual[:, 0],
+        opening_residual=residual[:, 1],
+        cost_history=cost_history,
+    )

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from world.model import step_euler, step_exact
-from world.scenario import Scenario
+from world.model.scenario import Scenario
+from world.model.unicycle import step_euler, step_exact
 
 
 def aged_plan(plan: np.ndarray, age: int) -> np.ndarray:

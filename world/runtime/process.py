@@ -23,10 +23,11 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from world.host_cpu import CpuTimes, cpu_shares, read_cpu_times
-from world.plant import advance_plant, aged_plan
-from world.record import RunRecord, build_record, per_step_arrays
-from world.runtime import (
+from world.model.record import RunRecord, record_of
+from world.model.scenario import Scenario
+from world.model.steps import ClosedLoop
+from world.runtime.host_cpu import CpuTimes, cpu_shares, read_cpu_times
+from world.runtime.session import (
     EXIT_FAILED,
     EXIT_OK,
     EXIT_STOPPED,
@@ -40,9 +41,7 @@ from world.runtime import (
     freeze_heap,
     open_session,
 )
-from world.scenario import Scenario
-from world.telemetry import StepTelemetry
-from world.wire import (
+from world.runtime.wire import (
     MAX_LEAD_IN_S,
     DropCounter,
     KeySpace,
@@ -61,31 +60,6 @@ log = logging.getLogger("world")
 # How long the world waits for the agents to leave after the last step.
 LEAVE_TIMEOUT_S = 5.0
 MODES = ("lockstep", "realtime")
-
-
-def tail_input(plan: np.ndarray, age: int) -> tuple[np.ndarray, np.ndarray]:
-    """What a robot without a report applies `age` >= 1 steps after its last plan (N, 2) was
-    made: that plan's input of step `age`, or a stop past its end; and the rest of it, shifted
-    and padded with stops, as the step's plan (N, 2)."""
-    shifted = aged_plan(plan, age)
-    return shifted[0].copy(), shifted
-
-
-def store_report(per_step: dict[str, np.ndarray], report: StepReport, *, refined: bool) -> None:
-    """refined: the report replaced one of the same step that was not final, with more
-    generations."""
-    k, j = report.k, report.robot
-    per_step["refined"][k, j] = refined
-    per_step["repaired"][k, j] = report.repaired
-    per_step["generations"][k, j] = report.generations
-    per_step["terminal_residual"][k, j] = report.terminal_residual
-    per_step["opening_residual"][k, j] = report.opening_residual
-    per_step["cost"][k, j] = report.cost
-    width = min(len(report.cost_history), per_step["cost_history"].shape[2])
-    per_step["cost_history"][k, j, :width] = report.cost_history[:width]
-    per_step["compute_s"][k, j] = report.compute_s
-    per_step["deadline_met"][k, j] = report.deadline_met
-    per_step["stale_bests"][k, j] = report.stale_bests
 
 
 class World:
@@ -113,55 +87,39 @@ class World:
         self.keys = keys
         self.stop = stop
         self.limits = Limits.of(scenario)
-        steps, robots = scenario.step_count, scenario.robot_count
-        self.states = np.empty((steps + 1, robots, 3))
-        self.states[0] = scenario.initial
-        self.inputs = np.empty((steps, robots, 2))
-        self.plans = np.empty((steps, robots, scenario.mpc.horizon_steps, 2))
-        self.per_step = per_step_arrays(steps, robots, scenario.ccpso.generations)
-        self.done = 0  # steps applied
+        robots = scenario.robot_count
+        self.loop = ClosedLoop(scenario)
         self.drops = DropCounter(log)
         self.agent_drops = np.zeros(robots, dtype=np.int64)
         self.injected = np.zeros((2, robots), dtype=np.int64)  # drops, delays
-        self.tick_late_s = np.zeros(steps)
-        self.input_slack_s = np.full((steps, robots), np.nan)
-        self.cpu_stolen = np.full(steps, np.nan)
-        self.cpu_idle = np.full(steps, np.nan)
         self._cpu_mark: CpuTimes | None = None  # the CPU times when step _cpu_step began
         self._cpu_step = -1
         self.received: dict[int, float] = {}  # robot -> when its first report of this step came
         self.refined: set[int] = set()  # robots whose report of this step replaced one
         # Robot-steps (j, k) with a report after their step was applied, counted once each;
         # those whose applied report was not final had their input in time: a final one that
-        # comes later is a late refinement (per_step["refinement_late"]), not a late input.
+        # comes later is a late refinement (row "refinement_late"), not a late input.
         self.late_reports = 0
         self._late: set[tuple[int, int]] = set()
         self._unfinished: set[tuple[int, int]] = set()
-        # Each robot's last plan (N, 2) and the step it was made for: its tail when silent.
-        self.last_plan = np.zeros((robots, scenario.mpc.horizon_steps, 2))
-        self.last_step = np.full(robots, -1, dtype=np.int64)
         self.roster = np.ones(robots, dtype=bool)
         self.inbox = Inbox()
         self.presence = Presence(keys)
         self.running = False
         self.reports: dict[int, StepReport] = {}
 
+    @property
+    def done(self) -> int:
+        """Steps applied."""
+        return self.loop.done
+
     def record(self) -> RunRecord:
         """The record of the steps applied so far (all of them after a complete run)."""
-        k = self.done
-        return build_record(
-            self.scenario,
-            self.states[: k + 1].copy(),
-            self.inputs[:k].copy(),
-            self.plans[:k].copy(),
-            {name: values[:k].copy() for name, values in self.per_step.items()},
+        return record_of(
+            self.loop,
             dropped_messages=int(self.drops.total + self.agent_drops.sum()),
-            injected_drops=self.injected[0].copy(),
-            injected_delays=self.injected[1].copy(),
-            tick_late_s=self.tick_late_s[:k].copy(),
-            input_slack_s=self.input_slack_s[:k].copy(),
-            cpu_stolen=self.cpu_stolen[:k].copy(),
-            cpu_idle=self.cpu_idle[:k].copy(),
+            injected_drops=self.injected[0],
+            injected_delays=self.injected[1],
         )
 
     def run(self, session: zenoh.Session, *, startup_timeout_s: float) -> None:
@@ -202,25 +160,25 @@ class World:
                     tick = t0 + k * dt_s
                     due = start if k == 0 else tick  # when the step's states go out
                     self._idle_until(due, step=k)  # late reports of k - 1: counted, dropped
-                    self.tick_late_s[k] = max(0.0, time.perf_counter() - due)
+                    self.loop.world_rows["tick_late_s"][k] = max(0.0, time.perf_counter() - due)
                     deadline = tick + dt_s
                 self._step_begins(k)
                 self.roster = np.array([j in self.presence.ready for j in robots])
                 for j in robots:
                     since_tick_s = None if tick is None else time.perf_counter() - tick
                     state = encode_state(
-                        k, j, self.states[k, j], self.roster, since_tick_s=since_tick_s
+                        k, j, self.loop.states[k, j], self.roster, since_tick_s=since_tick_s
                     )
                     state_pubs[j].put(state)
                 self._collect(k, deadline)
                 self._apply(k, deadline)
-                telemetry.put(encode_telemetry(self.telemetry(k)))
+                telemetry.put(encode_telemetry(self.loop.telemetry(k)))
             final = self.scenario.step_count
             if self.mode == "realtime":  # the last step, too, lasts until its tick
                 self._idle_until(t0 + final * dt_s, step=final)
             self._step_begins(final)
             for j in robots:
-                state_pubs[j].put(encode_state(final, j, self.states[final, j], self.roster))
+                state_pubs[j].put(encode_state(final, j, self.loop.states[final, j], self.roster))
             self.running = False
             self._wait_leave()
         finally:
@@ -235,28 +193,10 @@ class World:
         step k - 1's CPU shares, from its beginning to now."""
         now = read_cpu_times()
         if k > 0 and self._cpu_step == k - 1:
-            self.cpu_stolen[k - 1], self.cpu_idle[k - 1] = cpu_shares(self._cpu_mark, now)
+            shares = cpu_shares(self._cpu_mark, now)
+            rows = self.loop.world_rows
+            rows["cpu_stolen"][k - 1], rows["cpu_idle"][k - 1] = shares
         self._cpu_mark, self._cpu_step = now, k
-
-    def telemetry(self, k: int) -> StepTelemetry:
-        per_step = self.per_step
-        return StepTelemetry(
-            k=k,
-            t_s=k * self.scenario.run.dt_s,
-            states=self.states[k],
-            inputs=self.inputs[k],
-            plans=self.plans[k],
-            repaired=per_step["repaired"][k],
-            terminal_residual=per_step["terminal_residual"][k],
-            opening_residual=per_step["opening_residual"][k],
-            generations=per_step["generations"][k],
-            cost_history=per_step["cost_history"][k],
-            deadline_met=per_step["deadline_met"][k],
-            input_missing=per_step["input_missing"][k],
-            stale_bests=per_step["stale_bests"][k],
-            refined=per_step["refined"][k],
-            compute_s=per_step["compute_s"][k],
-        )
 
     def _wait_ready(self, timeout_s: float) -> None:
         deadline = time.perf_counter() + timeout_s
@@ -302,31 +242,17 @@ class World:
             self._handle(event, step=k, deadline=deadline)
 
     def _apply(self, k: int, deadline: float | None) -> None:
-        per_step = self.per_step
         # A refinement comes by the next step's end or never: older entries can go.
         self._unfinished = {late for late in self._unfinished if late[1] >= k - 1}
         self._unfinished.update((j, k) for j, report in self.reports.items() if not report.final)
-        for j in range(self.scenario.robot_count):
-            report = self.reports.get(j)
-            if report is None:  # silent: the tail of its last plan, then a stop
-                age = (
-                    k - int(self.last_step[j]) if self.last_step[j] >= 0 else len(self.last_plan[j])
-                )
-                self.inputs[k, j], self.plans[k, j] = tail_input(self.last_plan[j], age)
-                per_step["input_missing"][k, j] = True
-                per_step["deadline_met"][k, j] = False
-                continue
-            self.inputs[k, j] = report.input
-            self.plans[k, j] = report.plan
+        self.loop.apply(k, self.reports)
+        rows = self.loop.rows
+        for j, report in self.reports.items():
+            rows["refined"][k, j] = j in self.refined
             if deadline is not None:
-                self.input_slack_s[k, j] = deadline - self.received[j]
-            store_report(per_step, report, refined=j in self.refined)
+                rows["input_slack_s"][k, j] = deadline - self.received[j]
             self.agent_drops[j] = report.dropped_messages
             self.injected[:, j] = (report.injected_drops, report.injected_delays)
-            self.last_plan[j] = report.plan
-            self.last_step[j] = k
-        self.states[k + 1] = advance_plant(self.scenario, self.states[k], self.inputs[k])
-        self.done = k + 1
 
     def _wait_leave(self) -> None:
         deadline = time.perf_counter() + LEAVE_TIMEOUT_S
@@ -376,7 +302,7 @@ class World:
         if first_in_time or late in self._unfinished:
             # Its input came in time; its refinement after the tick.
             self._unfinished.discard(late)
-            self.per_step["refinement_late"][k, robot] = True
+            self.loop.rows["refinement_late"][k, robot] = True
         elif late not in self._late:  # after its deadline, or from a robot that froze
             self._late.add(late)
             self.late_reports += 1
@@ -419,13 +345,13 @@ def run_world(
         world.record().save(out)
     if world.late_reports:
         log.warning("%d reports came after their step was applied (ignored)", world.late_reports)
-    late_refinements = int(world.per_step["refinement_late"].sum())
+    late_refinements = int(world.loop.rows["refinement_late"].sum())
     if late_refinements:  # in the record and the launcher's summary too
         log.info(
             "%d refined reports came after their step's tick (its first report was applied)",
             late_refinements,
         )
-    missing = int(world.per_step["input_missing"][: world.done].sum())
+    missing = int(world.loop.rows["input_missing"][: world.done].sum())
     if missing:
         log.warning("%d robot-steps without a report followed their plan's tail", missing)
     if world.drops.bad:  # the agents name their own bad payloads

@@ -8,19 +8,17 @@ robots in one batch; an agent process with its own robot only.
 
 from __future__ import annotations
 
+import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
-from agents.kernels import generation_batch, rollout_batch
-from agents.problem import (
-    Neighbourhood,
-    StepProblem,
-    neighbourhood,
-    plan_costs,
-    terminal_lateral_error,
-)
-from world.scenario import CcpsoConfig
+from agents.mpc.kernels import generation_batch, rollout_batch
+from agents.mpc.problem import StepProblem, finish_step
+from agents.mpc.solver import Exchange, StepTiming, shifted_plan
+from world.model.scenario import CcpsoConfig, Scenario
+from world.model.steps import StepResult
 
 
 @dataclass
@@ -48,43 +46,12 @@ class Swarm:
     global_rollout: np.ndarray
 
 
-@dataclass(frozen=True)
-class StepResult:
-    """A robot batch's answer for one control step.
-
-    plan: (B, N, 2) the final global best; cost: (B,) its cost against the neighbours' final
-    bests; generations: (B,) generations run; repaired: (B,) the plan passed the repair;
-    terminal_residual: (B,) |e_jy(t_k + T)| of the plan against the neighbours' final bests;
-    opening_residual: (B,) the same for the opening plan (the shifted previous plan, before any
-    repair): what the repair had to remove;
-    cost_history: (B, L) global-best cost after each generation.
-    """
-
-    plan: np.ndarray
-    cost: np.ndarray
-    generations: np.ndarray
-    repaired: np.ndarray
-    terminal_residual: np.ndarray
-    opening_residual: np.ndarray
-    cost_history: np.ndarray
-
-
-def box(problem: StepProblem) -> tuple[np.ndarray, np.ndarray]:
-    """Lower and upper bounds of a particle's entries, each (2,) [v, omega] (read-only)."""
-    return problem.bounds
-
-
-def shifted_plan(plan: np.ndarray) -> np.ndarray:
-    """The previous step's plan moved one step on, its last input repeated: (..., N, 2)."""
-    return np.concatenate([plan[..., 1:, :], plan[..., -1:, :]], axis=-2)
-
-
 def init_swarm(problem: StepProblem, uniform: np.ndarray, warm_plan: np.ndarray | None) -> Swarm:
     """Particles uniform in the box (uniform: (B, P, N, 2) in [0, 1)), velocities zero.
 
     warm_plan: (B, N, 2) or None; when given it replaces particle 0 (the MPC warm start).
     """
-    lower, upper = box(problem)
+    lower, upper = problem.bounds
     position = lower + uniform * (upper - lower)
     if warm_plan is not None:
         position[:, 0] = np.clip(warm_plan, lower, upper)
@@ -122,7 +89,7 @@ def run_generation(
     personal and global bests, then moves the particles by (9) with the inertia weight (17).
     """
     inertia = config.w_max - (config.w_max - config.w_min) * swarm.generation / config.generations
-    lower, upper = box(problem)
+    lower, upper = problem.bounds
     generation_batch(
         problem.state,
         problem.nbr_state,
@@ -163,28 +130,69 @@ def run_generation(
     swarm.generation += 1
 
 
-def finish_step(
-    problem: StepProblem,
-    plan: np.ndarray,
-    opening_plan: np.ndarray,
-    nbr_plans: np.ndarray,
-    generations: int | np.ndarray,
-    repaired: np.ndarray,
-    cost_history: np.ndarray,
-) -> StepResult:
-    """The step's answer for plan (B, N, 2), judged against the neighbours' final bests.
+class CcpsoSearch:
+    """One control step's CCPSO search for a batch of robots (a StepSolver): it can be stopped,
+    asked for its answer and resumed; an agent in real time reports the best so far before its
+    deadline, then goes on refining while the tick is still ahead (the generations of one
+    search, split into parts, are the generations of one uninterrupted search).
+    """
 
-    generations: the generations run, or (B,) one count per robot (SQP: its iterations)."""
-    nbh: Neighbourhood = neighbourhood(problem, nbr_plans)
-    both = np.stack([plan, opening_plan], axis=1)
-    residual = np.abs(terminal_lateral_error(problem, nbh, both))
-    cost = plan_costs(problem, nbh, plan[:, None])[:, 0]
-    return StepResult(
-        plan=plan,
-        cost=cost,
-        generations=np.full(len(plan), generations),
-        repaired=repaired,
-        terminal_residual=residual[:, 0],
-        opening_residual=residual[:, 1],
-        cost_history=cost_history,
-    )
+    def __init__(
+        self,
+        scenario: Scenario,
+        problem: StepProblem,
+        previous_plans: np.ndarray,
+        rngs: list[np.random.Generator],
+        exchange: Exchange,
+        timing: StepTiming | None = None,
+    ) -> None:
+        self.started = time.perf_counter()
+        self.config = scenario.ccpso
+        self.problem, self.rngs, self.exchange, self.timing = problem, rngs, exchange, timing
+        particles, steps = self.config.particles, problem.horizon_steps
+        self.opening = shifted_plan(previous_plans)
+        uniform = np.stack([rng.random((particles, steps, 2)) for rng in rngs])
+        self.swarm = init_swarm(problem, uniform, self.opening if self.config.warm_start else None)
+        self.nbr_plans = exchange(0, self.opening)
+        self.history = np.full((len(rngs), self.config.generations), np.nan)
+        # R1, R2 of (9b), drawn per generation
+        self.pair = np.empty((len(rngs), 2, particles, steps, 2))
+
+    @property
+    def generations(self) -> int:
+        """Generations run so far."""
+        return self.swarm.generation
+
+    @property
+    def complete(self) -> bool:
+        """All L generations run."""
+        return self.swarm.generation >= self.config.generations
+
+    def run(self, stop_early: Callable[[int], bool] | None = None) -> None:
+        """Run generations until all L are done or stop_early(l) says True; it is asked before
+        each generation l >= 2 (the anytime property: every global best is a repaired plan)."""
+        swarm, rngs, pair = self.swarm, self.rngs, self.pair
+        for generation in range(swarm.generation + 1, self.config.generations + 1):
+            if stop_early is not None and generation > 1 and stop_early(generation):
+                break
+            for row, rng in enumerate(rngs):
+                rng.random(out=pair[row])
+            run_generation(self.problem, swarm, self.nbr_plans, self.config, pair)
+            self.history[:, generation - 1] = swarm.global_cost
+            self.nbr_plans = self.exchange(generation, swarm.global_best)
+
+    def result(self) -> StepResult:
+        """The step's answer so far (copies: resuming the search does not change it)."""
+        swarm = self.swarm
+        result = finish_step(
+            self.problem,
+            swarm.global_best.copy(),
+            self.opening,
+            self.nbr_plans,
+            swarm.generation,
+            swarm.global_ok.copy(),
+            self.history.copy(),
+        )
+        if self.timing is not None:
+            self.timing.compute_s = time.perf_counter() - self.started
+        return result

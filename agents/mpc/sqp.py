@@ -14,11 +14,11 @@ import numpy as np
 from numba import njit
 from scipy.optimize import minimize
 
-from agents.ccpso import StepResult, box, finish_step, shifted_plan
-from agents.controller import Exchange, StepTiming
-from agents.kernels import rollout_plan, wrap_scalar
-from agents.problem import Neighbourhood, StepProblem, neighbourhood
-from world.scenario import Scenario
+from agents.mpc.kernels import rollout_plan, wrap_scalar
+from agents.mpc.problem import Neighbourhood, StepProblem, finish_step, neighbourhood
+from agents.mpc.solver import Exchange, StepTiming, StopEarly, shifted_plan
+from world.model.scenario import Scenario
+from world.model.steps import StepResult
 
 # A step's time is bounded by the iteration count; from the warm start SLSQP needs ~30 on the
 # paper's scenario, and 100 was never reached in a measured sample of 450 step problems.
@@ -42,49 +42,83 @@ class RobotSolve:
     cost_history: np.ndarray
 
 
-def solve_step_sqp(
-    scenario: Scenario,
-    problem: StepProblem,
-    previous_plans: np.ndarray,
-    exchange: Exchange,
-    *,
-    timing: StepTiming | None = None,
-    max_iterations: int = MAX_ITERATIONS,
-) -> StepResult:
-    """Solve problem (6) for every robot of `problem` with SLSQP, plans exchanged once per step.
+class SqpSearch:
+    """The SQP baseline as a StepSolver: every robot of the batch solves problem (6) with SLSQP
+    against its neighbours' opening plans (their shifted previous plans, exchange 0), warm-started
+    from its own; the solutions are exchanged once (exchange 1) and judged against them. It runs
+    to convergence in one `run` (stop_early is not asked; there is nothing to resume).
 
-    previous_plans: (B, N, 2) each robot's final plan of the previous step (zeros at k = 0).
-    Each robot optimises against its neighbours' opening plans (their shifted previous plans,
-    exchange 0), warm-started from its own; the solutions are exchanged once (exchange 1) and
-    the result is judged against them. Batch-agnostic: B = M in one process, B = 1 in an agent.
-    generations reports SLSQP iterations; repaired, whether |e_jy(t_k + T)| <= FEASIBLE_TOL
-    against the neighbour plans the robot solved with; cost_history: (B, L) the cost after each
-    iteration, NaN-padded to L = ccpso.generations.
+    Batch-agnostic: B = M in one process, B = 1 in an agent. generations reports SLSQP
+    iterations; repaired, whether |e_jy(t_k + T)| <= FEASIBLE_TOL against the neighbour plans
+    the robot solved with; cost_history: (B, L) the cost after each iteration, NaN-padded to
+    L = ccpso.generations.
     """
-    start = time.perf_counter()
-    opening = shifted_plan(previous_plans)
-    nbr_plans = exchange(0, opening)
-    nbh = neighbourhood(problem, nbr_plans)
-    width = scenario.ccpso.generations
-    plans = np.empty_like(opening)
-    iterations = np.zeros(len(opening), dtype=np.int64)
-    repaired = np.zeros(len(opening), dtype=bool)
-    history = np.full((len(opening), width), np.nan)
-    with one_blas_thread():
-        for b in range(len(opening)):
-            solved = solve_robot(
-                robot_problem(problem, b), robot_neighbourhood(nbh, b), opening[b], max_iterations
-            )
-            plans[b] = solved.plan
-            iterations[b] = solved.iterations
-            repaired[b] = solved.residual <= FEASIBLE_TOL
-            count = min(width, len(solved.cost_history))
-            history[b, :count] = solved.cost_history[:count]
-    final_nbr_plans = exchange(1, plans)
-    result = finish_step(problem, plans, opening, final_nbr_plans, iterations, repaired, history)
-    if timing is not None:
-        timing.compute_s = time.perf_counter() - start
-    return result
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        problem: StepProblem,
+        previous_plans: np.ndarray,
+        rngs: list[np.random.Generator],
+        exchange: Exchange,
+        timing: StepTiming | None = None,
+        *,
+        max_iterations: int = MAX_ITERATIONS,
+    ) -> None:
+        self.started = time.perf_counter()
+        self.problem, self.exchange, self.timing = problem, exchange, timing
+        self.max_iterations = max_iterations
+        self.opening = shifted_plan(previous_plans)
+        self.nbr_plans = exchange(0, self.opening)
+        batch = len(self.opening)
+        self.plans = self.opening.copy()
+        self.iterations = np.zeros(batch, dtype=np.int64)
+        self.repaired = np.zeros(batch, dtype=bool)
+        self.history = np.full((batch, scenario.ccpso.generations), np.nan)
+        self.solved = False
+
+    @property
+    def generations(self) -> int:
+        return int(self.iterations.max(initial=0))
+
+    @property
+    def complete(self) -> bool:
+        return self.solved
+
+    def run(self, stop_early: StopEarly | None = None) -> None:
+        if self.solved:
+            return
+        nbh = neighbourhood(self.problem, self.nbr_plans)
+        width = self.history.shape[1]
+        with one_blas_thread():
+            for b in range(len(self.opening)):
+                solved = solve_robot(
+                    robot_problem(self.problem, b),
+                    robot_neighbourhood(nbh, b),
+                    self.opening[b],
+                    self.max_iterations,
+                )
+                self.plans[b] = solved.plan
+                self.iterations[b] = solved.iterations
+                self.repaired[b] = solved.residual <= FEASIBLE_TOL
+                count = min(width, len(solved.cost_history))
+                self.history[b, :count] = solved.cost_history[:count]
+        self.nbr_plans = self.exchange(1, self.plans)
+        self.solved = True
+
+    def result(self) -> StepResult:
+        result = finish_step(
+            self.problem,
+            self.plans.copy(),
+            self.opening,
+            self.nbr_plans,
+            self.iterations.copy(),
+            self.repaired.copy(),
+            self.history.copy(),
+        )
+        if self.timing is not None:
+            self.timing.compute_s = time.perf_counter() - self.started
+        return result
 
 
 @contextlib.contextmanager
@@ -170,7 +204,7 @@ def solve_robot(
     iterate clipped into the box (SLSQP may step outside its bounds by round-off).
     """
     steps = warm_plan.shape[0]
-    lower, upper = (np.tile(bound, steps) for bound in box(problem))
+    lower, upper = (np.tile(bound, steps) for bound in problem.bounds)
     oracle = _Oracle(problem, nbh)
     x0 = np.clip(warm_plan.reshape(-1), lower, upper)
     history: list[float] = []

@@ -19,9 +19,9 @@ from typing import Any
 
 import numpy as np
 
-from world.reference import CircleReference, Reference, WaypointReference
+from world.model.reference import CircleReference, Reference, WaypointReference
 
-PAPER_SCENARIO_FILE = Path(__file__).with_name("scenarios") / "paper.toml"
+PAPER_SCENARIO_FILE = Path(__file__).parents[1] / "scenarios" / "paper.toml"
 
 
 def _read_only(*arrays: np.ndarray) -> Any:

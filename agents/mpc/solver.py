@@ -1,0 +1,109 @@
+"""The one solver interface: a control step's search that can run, stop, resume and answer.
+
+Every optimiser (CCPSO, the SQP baseline, any later one) is a class with the `StepSolver`
+methods, registered in `SOLVERS`; `start_step` builds the scenario's one for a step. Rounds go
+through an `exchange` callable, so the same search runs all robots in one process (the
+exchange reads the batch's own plans) and one robot per process (it publishes on Zenoh and
+waits for the neighbours).
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from agents.mpc.problem import StepProblem
+from world.model.scenario import Scenario
+from world.model.steps import StepResult
+
+# exchange(number, own_plans (B, N, 2)) -> neighbours' plans (B, K, N, 2) of the same number.
+# Number 0 is each robot's opening plan (its shifted previous plan), l >= 1 its plan after
+# round l (CCPSO: its global best after generation l).
+Exchange = Callable[[int, np.ndarray], np.ndarray]
+# stop_early(l) -> True to stop before round l (the anytime stop of real time).
+StopEarly = Callable[[int], bool]
+
+# Optimiser name -> (module, class); imported on first use, so SciPy loads only where SQP runs.
+SOLVERS: dict[str, tuple[str, str]] = {
+    "ccpso": ("agents.mpc.ccpso", "CcpsoSearch"),
+    "sqp": ("agents.mpc.sqp", "SqpSearch"),
+}
+
+
+def robot_rng(seed: int, robot: int) -> np.random.Generator:
+    """Robot j's random stream, the same in every process."""
+    return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(robot,)))
+
+
+@dataclass
+class StepTiming:
+    """Wall time of the step's optimisation, seconds (not part of any deterministic output)."""
+
+    compute_s: float = 0.0
+
+
+class StepSolver(Protocol):
+    """One control step's search for a batch of robots.
+
+    Built with (scenario, problem, previous_plans (B, N, 2), rngs, exchange, timing); the
+    opening exchange (number 0) happens in the constructor. `run` goes on until the search is
+    complete or stop_early says stop; `result` answers with the best so far (a copy: resuming
+    does not change it), and `run` may be called again to resume.
+    """
+
+    @property
+    def generations(self) -> int: ...
+
+    @property
+    def complete(self) -> bool: ...
+
+    def run(self, stop_early: StopEarly | None = None) -> None: ...
+
+    def result(self) -> StepResult: ...
+
+
+def start_step(
+    scenario: Scenario,
+    problem: StepProblem,
+    previous_plans: np.ndarray,
+    rngs: list[np.random.Generator],
+    exchange: Exchange,
+    *,
+    optimizer: str | None = None,
+    timing: StepTiming | None = None,
+) -> StepSolver:
+    """The step's search with `optimizer` (default: the scenario's), opening exchange done.
+
+    previous_plans: (B, N, 2) each robot's final plan of the previous step (zeros at k = 0);
+    rngs: one generator per robot of the batch, in batch order."""
+    module, name = SOLVERS[optimizer or scenario.mpc.optimizer]
+    solver_class = getattr(importlib.import_module(module), name)
+    return solver_class(scenario, problem, previous_plans, rngs, exchange, timing)
+
+
+def solve_step(
+    scenario: Scenario,
+    problem: StepProblem,
+    previous_plans: np.ndarray,
+    rngs: list[np.random.Generator],
+    exchange: Exchange,
+    *,
+    optimizer: str | None = None,
+    stop_early: StopEarly | None = None,
+    timing: StepTiming | None = None,
+) -> StepResult:
+    """One step's search run once (start_step, run, result)."""
+    search = start_step(
+        scenario, problem, previous_plans, rngs, exchange, optimizer=optimizer, timing=timing
+    )
+    search.run(stop_early)
+    return search.result()
+
+
+def shifted_plan(plan: np.ndarray) -> np.ndarray:
+    """The previous step's plan moved one step on, its last input repeated: (..., N, 2)."""
+    return np.concatenate([plan[..., 1:, :], plan[..., -1:, :]], axis=-2)

@@ -1,0 +1,1 @@
+"""The agent process: rounds with the neighbours, deadlines, fault injection, options."""

@@ -1,0 +1,185 @@
+"""The run record: what a run did, in one .npz file that anyone can recompute e(t) and E_T from.
+
+Its per-step arrays are those of `world.model.steps`' tables; `docs/reference/record.md` is
+generated from the same tables (`python -m scripts.docs`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import zipfile
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from world.model.errors import error_norm, performance_index, robot_errors
+from world.model.scenario import Scenario, scenario_from_json
+from world.model.steps import (
+    LIVE_FIELDS,
+    ROBOT_STEP_FIELDS,
+    WORLD_STEP_FIELDS,
+    ClosedLoop,
+    StepTelemetry,
+)
+
+# The record's own fields (name, shape, meaning), before the tables' per-step arrays.
+CORE_FIELDS: tuple[tuple[str, str, str], ...] = (
+    ("t", "(K + 1,)", "time of each state, s"),
+    ("states", "(K + 1, M, 3)", "true states [x_m, y_m, theta_rad]"),
+    ("inputs", "(K, M, 2)", "applied inputs [v_mps, omega_radps] over [t_k, t_k + dt)"),
+    ("plans", "(K, M, N, 2)", "each robot's final plan of the step (a silent robot's tail)"),
+    ("reference", "(K + 1, 3)", "the reference X_r(t)"),
+    ("error", "(K + 1,)", "e(t) (18), with the pattern in force at t"),
+    ("error_robot", "(K + 1, M, 3)", "each robot's error e_j (2)"),
+    ("E_T", "()", "the index (18): the sum of e(t_k) dt"),
+    ("dropped_messages", "()", "bad or stale payloads the processes dropped"),
+    ("injected_drops", "(M,)", "best messages each robot's fault injection dropped"),
+    ("injected_delays", "(M,)", "best messages each robot's fault injection delayed"),
+    ("scenario", "str", "the resolved scenario as JSON"),
+)
+# Fields that measure the machine a run ran on, not the run: they differ between two runs of
+# the same scenario and seed, whose other fields are bit-identical.
+MACHINE_FIELDS = frozenset(f.name for f in (*ROBOT_STEP_FIELDS, *WORLD_STEP_FIELDS) if f.machine)
+
+
+class _RecordMethods:
+    def save(self, path: str | Path) -> None:
+        """Write atomically: a reader never sees half a record."""
+        path = Path(path)
+        tmp = path.with_name(path.name + ".partial.npz")
+        np.savez_compressed(tmp, **{f.name: getattr(self, f.name) for f in fields(self)})
+        tmp.replace(path)
+
+    @classmethod
+    def load(cls, path: str | Path) -> RunRecord:
+        """Read a run.npz; a file that is not one raises ValueError naming what is wrong."""
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                values = {f.name: data[f.name] for f in fields(cls) if f.name in data}
+        except (zipfile.BadZipFile, EOFError) as exc:
+            raise ValueError(f"not an .npz archive ({exc})") from None
+        missing = sorted({"states", "inputs", "scenario"} - set(values))
+        if missing:
+            raise ValueError(f"not a run record: no {', '.join(missing)}")
+        _fill_later_fields(values)
+        values["scenario"] = str(values["scenario"])
+        try:
+            return cls(**values)
+        except TypeError:
+            absent = sorted(f.name for f in fields(cls) if f.name not in values)
+            raise ValueError(f"not a run record: no {', '.join(absent)}") from None
+
+    def resolved_scenario(self) -> Scenario:
+        return scenario_from_json(self.scenario)
+
+    def telemetry(self, k: int) -> Any:
+        """Step k of a finished run, as it was reported live (a StepTelemetry)."""
+        return StepTelemetry(
+            k=k,
+            t_s=float(self.t[k]),
+            states=self.states[k],
+            inputs=self.inputs[k],
+            plans=self.plans[k],
+            **{f.name: getattr(self, f.name)[k] for f in LIVE_FIELDS},
+        )
+
+
+def _fill_later_fields(values: dict[str, np.ndarray]) -> None:
+    """Records written before a field existed load it at its default (the run had none)."""
+    steps, robots = values["inputs"].shape[:2]
+    for name in ("injected_drops", "injected_delays"):
+        values.setdefault(name, np.zeros(robots, dtype=np.int64))
+    for f in ROBOT_STEP_FIELDS:
+        if not f.shape:
+            values.setdefault(f.name, np.full((steps, robots), f.default, f.dtype))
+    for f in WORLD_STEP_FIELDS:
+        values.setdefault(f.name, np.full(steps, f.default, f.dtype))
+
+
+RunRecord = dataclasses.make_dataclass(
+    "RunRecord",
+    [
+        *((name, Any) for name, _, _ in CORE_FIELDS[:-1]),
+        *((f.name, np.ndarray) for f in (*ROBOT_STEP_FIELDS, *WORLD_STEP_FIELDS)),
+        ("scenario", str),
+    ],
+    bases=(_RecordMethods,),
+    frozen=True,
+)
+RunRecord.__module__ = __name__
+RunRecord.__doc__ = """Arrays of one run, K steps, M robots, horizon N, L generations: the
+CORE_FIELDS, then one (K, M, ...) array per field of ROBOT_STEP_FIELDS and one (K,) array per
+field of WORLD_STEP_FIELDS (docs/reference/record.md lists them all)."""
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """reference: (K + 1, 3); error_robot: (K + 1, M, 3); error: (K + 1,); E_T: float."""
+
+    reference: np.ndarray
+    error_robot: np.ndarray
+    error: np.ndarray
+    E_T: float
+
+
+def evaluate_states(scenario: Scenario, states: np.ndarray) -> Evaluation:
+    """e_j, e(t) and E_T of true states (K + 1, M, 3), with the pattern in force at each t."""
+    t = np.arange(len(states)) * scenario.run.dt_s
+    reference = scenario.reference.sample(t)
+    nbr_index, nbr_weight = scenario.neighbor_table()
+    errors = robot_errors(
+        states, scenario.offsets_at(t), reference, nbr_index, nbr_weight, scenario.mu
+    )
+    error = error_norm(errors, np.asarray(scenario.mpc.q))
+    return Evaluation(reference, errors, error, performance_index(error, scenario.run.dt_s))
+
+
+def record_of(
+    loop: ClosedLoop,
+    *,
+    dropped_messages: int = 0,
+    injected_drops: np.ndarray | None = None,
+    injected_delays: np.ndarray | None = None,
+) -> RunRecord:
+    """The record of the loop's applied steps (all of them after a complete run)."""
+    scenario, k = loop.scenario, loop.done
+    states = loop.states[: k + 1].copy()
+    evaluation = evaluate_states(scenario, states)
+    robots = scenario.robot_count
+    drops = np.zeros(robots, np.int64) if injected_drops is None else injected_drops
+    delays = np.zeros(robots, np.int64) if injected_delays is None else injected_delays
+    return RunRecord(
+        t=np.arange(k + 1) * scenario.run.dt_s,
+        states=states,
+        inputs=loop.inputs[:k].copy(),
+        plans=loop.plans[:k].copy(),
+        reference=evaluation.reference,
+        error=evaluation.error,
+        error_robot=evaluation.error_robot,
+        E_T=np.array(evaluation.E_T),
+        dropped_messages=np.array(dropped_messages),
+        injected_drops=np.asarray(drops, dtype=np.int64).copy(),
+        injected_delays=np.asarray(delays, dtype=np.int64).copy(),
+        scenario=scenario.to_json(),
+        **{name: values[:k].copy() for name, values in loop.rows.items()},
+        **{name: values[:k].copy() for name, values in loop.world_rows.items()},
+    )
+
+
+def field_reference() -> list[tuple[str, str, str]]:
+    """(name, shape, meaning) of every record field, for the generated reference page."""
+    per_robot = [
+        (f.name, f"(K, M{''.join(', ' + str(d) for d in f.shape)})", _describe(f))
+        for f in ROBOT_STEP_FIELDS
+    ]
+    per_step = [(f.name, "(K,)", _describe(f)) for f in WORLD_STEP_FIELDS]
+    return [*CORE_FIELDS, *per_robot, *per_step]
+
+
+def _describe(field: Any) -> str:
+    notes = [f"dtype {np.dtype(field.dtype).name}", f"default {field.default}"]
+    if field.machine:
+        notes.append("measures the machine")
+    return f"{field.doc} ({', '.join(notes)})"
