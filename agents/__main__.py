@@ -1,4 +1,4 @@
-"""`python -m agents`: one robot's agent process of a distributed run (see agents/process.py)."""
+"""`python -m agents`: one robot's agent process of a distributed run (agents/runtime/agent.py)."""
 
 from __future__ import annotations
 
@@ -87,10 +87,8 @@ def main(argv: list[str] | None = None) -> int:
     except WireError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    from agents.runtime.process import (  # after the checks: bad input fails fast
-        AgentOptions,
-        run_agent,
-    )
+    from agents.runtime.agent import run_agent  # after the checks: bad input fails fast
+    from agents.runtime.options import AgentOptions
 
     options = AgentOptions(
         mode=args.mode,

@@ -400,7 +400,7 @@ class Network:
 def compile_kernels(scenario: Scenario) -> None:
     """Compile the optimiser's numba kernels once, into their on-disk cache, before M agents
     would each compile them at once (on a fresh checkout that is tens of CPU seconds each)."""
-    from agents.runtime.process import warm_up
+    from agents.runtime.agent import warm_up
 
     start = time.perf_counter()
     warm_up(scenario, 0)

@@ -8,7 +8,6 @@ restarted or resumed one rejoins), with margins for a loaded 2-core machine.
 from __future__ import annotations
 
 import gc
-import logging
 import os
 import signal
 import time
@@ -17,82 +16,29 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-
-from agents.runtime.process import AgentOptions, Mailbox
-from scripts.cli import find_child
-from tests.test_distributed import (
-    Stderr,
-    child_pid,
-    free_port,
-    group_gone,
-    start,
+from helpers import LEASE_S, Processes, ScenarioFile, assert_complete, child_pid, group_gone
+from mailboxes import (
+    BUDGET_S,
+    deliver,
+    mailbox_with_neighbours,
+    plan_numbered,
+    robot_0_mailbox,
+    timed_round,
 )
-from tests.test_viz import read_rrd, verify
+from recordings import read_rrd, verify
+
+from agents.runtime.mailbox import Mailbox
+from agents.runtime.options import AgentOptions
+from scripts.cli import find_child
 from viz import recording as rec
 from world.model.convergence import THRESHOLD
 from world.model.record import RunRecord
 from world.model.scenario import default_scenario
-from world.runtime.session import Inbox, Presence, StopFlag, freeze_heap
-from world.runtime.wire import DropCounter, KeySpace, encode_best, encode_state, new_run_id
+from world.runtime.session import freeze_heap
+from world.runtime.wire import encode_best, encode_state
 
-SMALL_RT = """
-[run]
-seed = 7
-duration_s = {duration}
-[ccpso]
-particles = 12
-generations = 40
-[robots]
-initial = [[-0.5, -1.0, 0.0], [0.0, -1.0, 1.5707963267948966], [0.5, -1.0, 1.5707963267948966]]
-leaders = [0]
-"""
+SWARM = {"particles": 12, "generations": 40}  # the small realtime scenario's
 DT_S = 0.2
-LEASE_S = 1.0
-
-
-def small(tmp_path: Path, duration: float) -> Path:
-    path = tmp_path / "small.toml"
-    path.write_text(SMALL_RT.format(duration=duration))
-    return path
-
-
-def launch(tmp_path: Path, *extra: str):
-    out = tmp_path / "run.npz"
-    proc = start(
-        "-m",
-        "scripts.launch",
-        "--mode",
-        "realtime",
-        "--lease",
-        f"{LEASE_S:g}",
-        "--out",
-        str(out),
-        "--listen",
-        f"tcp/127.0.0.1:{free_port()}",
-        *extra,
-    )
-    return proc, Stderr(proc), out
-
-
-def run_to_the_end(tmp_path: Path, *extra: str, timeout_s: float) -> RunRecord:
-    """A realtime launch that must exit 0 and leave no process behind; its record."""
-    proc, stderr, out = launch(tmp_path, *extra)
-    code = proc.wait(timeout=timeout_s)
-    stderr.thread.join(timeout=5)
-    assert code == 0, stderr.text[-3000:]
-    assert group_gone(proc.pid)
-    return RunRecord.load(out)
-
-
-def complete(record: RunRecord, steps: int) -> None:
-    """No corrupt record: every step there, every state finite, and (on Linux) every step's
-    CPU shares measured, the last one too when the run was stopped after it."""
-    assert len(record.inputs) == steps
-    assert np.isfinite(record.states).all() and np.isfinite(record.error).all()
-    if Path("/proc/stat").exists():
-        shares = np.stack([record.cpu_stolen, record.cpu_idle])
-        assert ((shares >= 0) & (shares <= 1)).all(), shares
-        assert (shares.sum(axis=0) <= 1 + 1e-12).all()
 
 
 # An input misses its tick when a process is held up for longer than the agents' margin (30 ms
@@ -132,10 +78,10 @@ def fault_window(record: RunRecord, robot: int) -> tuple[int, int]:
     return start, stop
 
 
-def test_realtime_paper_scenario_meets_its_deadlines(tmp_path: Path) -> None:
+def test_realtime_paper_scenario_meets_its_deadlines(tmp_path: Path, processes: Processes) -> None:
     """The paper's scenario for 20 s in real time with 5 agents: every input by its tick."""
-    record = run_to_the_end(tmp_path, "--duration", "20", timeout_s=150)
-    complete(record, 100)
+    record = processes.run_realtime(tmp_path / "run.npz", "--duration", "20", timeout_s=150)
+    assert_complete(record, 100)
     hit = float(record.deadline_met.mean())
     gens = record.generations
     print(f"deadline hit rate {hit:.3f}, generations mean {gens.mean():.1f} min {gens.min()}")
@@ -157,8 +103,11 @@ def test_realtime_paper_scenario_meets_its_deadlines(tmp_path: Path) -> None:
     assert (timed | missed).all(), np.argwhere(~(timed | missed))
 
 
-def kill_at_5_s(tmp_path: Path, *extra: str, duration: float) -> tuple[RunRecord, str, int, int]:
-    proc, stderr, out = launch(tmp_path, "--scenario", str(small(tmp_path, duration)), *extra)
+def kill_at_5_s(
+    processes: Processes, scenario_file: ScenarioFile, out: Path, *extra: str, duration: float
+) -> tuple[RunRecord, str, int, int]:
+    toml = scenario_file(duration_s=duration, **SWARM)
+    proc, stderr = processes.launch_realtime(out, "--scenario", str(toml), *extra)
     stderr.wait_steps(25, timeout_s=90)  # t = 5 s
     victim = child_pid(proc.pid, "--robot\x001\x00")
     os.kill(victim, signal.SIGKILL)
@@ -168,10 +117,13 @@ def kill_at_5_s(tmp_path: Path, *extra: str, duration: float) -> tuple[RunRecord
     return RunRecord.load(out), stderr.text, code, victim
 
 
-def test_sigkill_at_5_s_the_run_goes_on_and_the_robot_halts(tmp_path: Path) -> None:
-    record, text, code, victim = kill_at_5_s(tmp_path, duration=9.0)
+def test_sigkill_at_5_s_the_run_goes_on_and_the_robot_halts(
+    tmp_path: Path, scenario_file: ScenarioFile, processes: Processes
+) -> None:
+    out = tmp_path / "run.npz"
+    record, text, code, victim = kill_at_5_s(processes, scenario_file, out, duration=9.0)
     assert code == 1 and f"agent 1 (pid {victim}) was killed by SIGKILL" in text
-    complete(record, 45)
+    assert_complete(record, 45)
     assert record.tick_late_s.max() < DT_S
     killed, end = fault_window(record, 1)
     assert killed >= 24 and end == 45, (killed, end)  # from the kill to the end
@@ -189,11 +141,14 @@ def test_sigkill_at_5_s_the_run_goes_on_and_the_robot_halts(tmp_path: Path) -> N
     assert after.max() < 1.0, f"e_j position part after the kill: max {after.max():.3f}"
 
 
-def test_sigkill_with_restart_rejoins_and_converges_again(tmp_path: Path) -> None:
-    record, text, code, _ = kill_at_5_s(tmp_path, "--restart", duration=16.0)
+def test_sigkill_with_restart_rejoins_and_converges_again(
+    tmp_path: Path, scenario_file: ScenarioFile, processes: Processes
+) -> None:
+    out = tmp_path / "run.npz"
+    record, text, code, _ = kill_at_5_s(processes, scenario_file, out, "--restart", duration=16.0)
     assert code == 0, text[-3000:]
     assert "restarted agent 1" in text
-    complete(record, 80)
+    assert_complete(record, 80)
     assert record.tick_late_s.max() < DT_S
     killed, rejoined = fault_window(record, 1)
     assert killed >= 24 and rejoined > killed, ("the kill left no trace", killed, rejoined)
@@ -203,8 +158,12 @@ def test_sigkill_with_restart_rejoins_and_converges_again(tmp_path: Path) -> Non
     assert after.min() <= THRESHOLD, f"e(t) after the rejoin: min {after.min():.3f}"
 
 
-def test_sigstop_for_twice_the_lease_is_detected_survived_and_rejoined(tmp_path: Path) -> None:
-    proc, stderr, out = launch(tmp_path, "--scenario", str(small(tmp_path, 16.0)))
+def test_sigstop_for_twice_the_lease_is_detected_survived_and_rejoined(
+    tmp_path: Path, scenario_file: ScenarioFile, processes: Processes
+) -> None:
+    out = tmp_path / "run.npz"
+    toml = scenario_file(duration_s=16.0, **SWARM)
+    proc, stderr = processes.launch_realtime(out, "--scenario", str(toml))
     stderr.wait_steps(15, timeout_s=90)
     victim = child_pid(proc.pid, "--robot\x002\x00")
     os.kill(victim, signal.SIGSTOP)
@@ -218,7 +177,7 @@ def test_sigstop_for_twice_the_lease_is_detected_survived_and_rejoined(tmp_path:
     assert "robot 2 left the run" in stderr.text  # detected by its lease
     assert group_gone(proc.pid)
     record = RunRecord.load(out)
-    complete(record, 80)
+    assert_complete(record, 80)
     frozen, resumed = fault_window(record, 2)
     without_s = (resumed - frozen) * DT_S
     assert frozen >= 14 and without_s > max(LEASE_S, frozen_s - 2 * DT_S), (frozen, resumed)
@@ -231,15 +190,18 @@ def test_sigstop_for_twice_the_lease_is_detected_survived_and_rejoined(tmp_path:
     [(signal.SIGINT, "running"), (signal.SIGTERM, "agent frozen"), (signal.SIGTERM, "starting")],
 )
 def test_a_signal_ends_a_realtime_run_within_5_s_with_a_complete_record_and_a_valid_rrd(
-    tmp_path: Path, sig: signal.Signals, state: str
+    tmp_path: Path,
+    scenario_file: ScenarioFile,
+    processes: Processes,
+    sig: signal.Signals,
+    state: str,
 ) -> None:
     """Ctrl-C (SIGINT to the whole group) mid-run; `kill` (SIGTERM to the launcher alone) while
     an agent is SIGSTOPped, or while the processes are still starting: every process is gone
     within 5 s, the record holds the steps done and the recording the same steps."""
-    rrd = tmp_path / "run.rrd"
-    proc, stderr, out = launch(
-        tmp_path, "--scenario", str(small(tmp_path, 60.0)), "--save", str(rrd)
-    )
+    rrd, out = tmp_path / "run.rrd", tmp_path / "run.npz"
+    toml = scenario_file(duration_s=60.0, **SWARM)
+    proc, stderr = processes.launch_realtime(out, "--scenario", str(toml), "--save", str(rrd))
     if state == "starting":
         # Once the launcher has started its children, which are importing or connecting.
         deadline = time.perf_counter() + 60
@@ -269,7 +231,7 @@ def test_a_signal_ends_a_realtime_run_within_5_s_with_a_complete_record_and_a_va
     steps = len(record.inputs)
     assert f"record of {steps} steps" in stderr.text
     assert state == "starting" or steps >= 10
-    complete(record, steps)
+    assert_complete(record, steps)
     if steps:
         verify(rrd)
         logged = read_rrd(rrd).get(f"/{rec.ERROR_FORMATION}")
@@ -281,20 +243,9 @@ def deadline_of_a_state(*, since_tick_s: float | None, busy_s: float) -> tuple[f
     """A realtime Mailbox of robot 0 gets its state of step 0 (sent since_tick_s after the
     tick) through a timed callback, and handles it busy_s later: (before, deadline, after),
     before and after bracketing the callback."""
-    scenario = default_scenario()
-    keys = KeySpace(new_run_id())
-    inbox, stop = Inbox(), StopFlag()
-    mailbox = Mailbox(
-        robot=0,
-        scenario=scenario,
-        keys=keys,
-        inbox=inbox,
-        presence=Presence(keys),
-        drops=DropCounter(logging.getLogger("test")),
-        stop=stop,
-        options=AgentOptions(mode="realtime"),
-    )
-    state = np.array(scenario.initial[0])
+    mailbox = robot_0_mailbox(AgentOptions(mode="realtime"))
+    inbox, stop = mailbox.inbox, mailbox.stop
+    state = np.array(default_scenario().initial[0])
     sample = SimpleNamespace(payload=encode_state(0, 0, state, since_tick_s=since_tick_s))
     before = time.perf_counter()
     inbox.on_timed_sample(("state", 0))(sample)
@@ -329,59 +280,20 @@ def test_a_deadline_counts_from_the_tick_when_the_state_left_before_it() -> None
     assert before + budget <= deadline <= after + budget
 
 
-def test_step_0_has_a_lead_in_before_its_tick(tmp_path: Path) -> None:
+def test_step_0_has_a_lead_in_before_its_tick(
+    tmp_path: Path, scenario_file: ScenarioFile, processes: Processes
+) -> None:
     """With --lead-in 1.0 the first reports are due 1.2 s after the first states: more than a
     period before their deadline even if the first step's rounds wait their whole budget (40
     generations x 10 ms), which no report of a later step can be."""
-    record = run_to_the_end(
-        tmp_path, "--scenario", str(small(tmp_path, 1.0)), "--lead-in", "1.0", timeout_s=90
+    toml = scenario_file(duration_s=1.0, **SWARM)
+    record = processes.run_realtime(
+        tmp_path / "run.npz", "--scenario", str(toml), "--lead-in", "1.0", timeout_s=90
     )
-    complete(record, 5)
+    assert_complete(record, 5)
     assert record.deadline_met.all() and not record.input_missing.any()
     assert (record.input_slack_s[0] > DT_S).all(), record.input_slack_s[0]
     assert record.tick_late_s.max() < DT_S
-
-
-def mailbox_with_neighbours(options: AgentOptions) -> Mailbox:
-    """Robot 0 of the paper's ring (neighbours 1 and 4, both alive) at step 0, not yet in a
-    step (no deadline): its rounds wait only for their round budget."""
-    scenario = default_scenario()
-    keys = KeySpace(new_run_id())
-    mailbox = Mailbox(
-        robot=0,
-        scenario=scenario,
-        keys=keys,
-        inbox=Inbox(),
-        presence=Presence(keys),
-        drops=DropCounter(logging.getLogger("test")),
-        stop=StopFlag(),
-        options=options,
-    )
-    mailbox.presence.alive.update({1, 4})
-    return mailbox
-
-
-def plan_numbered(number: int, k: int = 0) -> np.ndarray:
-    """A plan in the box that says which best it is: v = 0.01 * number + 0.001 * k."""
-    plan = np.zeros((default_scenario().mpc.horizon_steps, 2))
-    plan[:, 0] = 0.01 * number + 0.001 * k
-    return plan
-
-
-def deliver(mailbox: Mailbox, sender: int, number: int, k: int = 0) -> None:
-    payload = encode_best(k, number, sender, plan_numbered(number, k))
-    mailbox.handle(("data", ("best", sender), payload))
-
-
-def timed_round(mailbox: Mailbox, number: int) -> tuple[float, np.ndarray]:
-    """(seconds the round took, the speed each neighbour slot's plan starts with)."""
-    exchange = mailbox.exchange(lambda number, plan: None)
-    start = time.perf_counter()
-    out = exchange(number, np.zeros((1, default_scenario().mpc.horizon_steps, 2)))
-    return time.perf_counter() - start, out[0, :, 0, 0]
-
-
-BUDGET_S = 0.3
 
 
 def test_a_realtime_round_uses_bests_within_the_lag_without_waiting() -> None:

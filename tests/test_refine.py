@@ -14,22 +14,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import Processes, ScenarioFile, assert_complete, small_scenario
+from mailboxes import BUDGET_S, deliver, mailbox_with_neighbours, timed_round
 
 from agents.inprocess import batch_exchange, run_inprocess
 from agents.mpc.ccpso import CcpsoSearch
 from agents.mpc.problem import step_problem
 from agents.mpc.solver import robot_rng, solve_step
-from agents.runtime.process import REFINE_MARGIN_S, AgentOptions, GenerationClock
-from tests.test_closed_loop import small_scenario
-from tests.test_realtime import (
-    BUDGET_S,
-    SMALL_RT,
-    complete,
-    deliver,
-    mailbox_with_neighbours,
-    run_to_the_end,
-    timed_round,
-)
+from agents.runtime.clock import REFINE_MARGIN_S, GenerationClock
+from agents.runtime.options import AgentOptions
 from world.model.record import RunRecord
 from world.model.scenario import default_scenario
 from world.runtime.process import World
@@ -208,23 +201,20 @@ class _Sample:
     payload: bytes
 
 
-# The small realtime scenario with the paper's optimiser (50 particles, 100 generations).
-REFINE_RT = SMALL_RT.replace("[ccpso]\nparticles = 12\ngenerations = 40\n", "").format(duration=3.0)
-
-
-def test_a_realtime_run_with_a_short_first_phase_refines_its_steps(tmp_path: Path) -> None:
+def test_a_realtime_run_with_a_short_first_phase_refines_its_steps(
+    tmp_path: Path, scenario_file: ScenarioFile, processes: Processes
+) -> None:
     """A margin that leaves the agents 10 ms of each 200 ms step before their report (the
     paper's 50 particles and 100 generations take longer): with refinement they go on with
     the step's generations after it, without they stop there; every input in time."""
-    assert "[ccpso]" not in REFINE_RT
-    scenario = tmp_path / "refine.toml"
-    scenario.write_text(REFINE_RT)
+    # The small realtime scenario with the paper's optimiser (50 particles, 100 generations).
+    scenario = scenario_file(duration_s=3.0, particles=None, generations=None, name="refine.toml")
+    assert "[ccpso]" not in scenario.read_text()
+    flags = ("--scenario", str(scenario), "--margin", "0.19")
     means = {}
     for variant in ((), ("--no-refine",)):
-        record = run_to_the_end(
-            tmp_path, "--scenario", str(scenario), "--margin", "0.19", *variant, timeout_s=90
-        )
-        complete(record, 15)
+        record = processes.run_realtime(tmp_path / "run.npz", *flags, *variant, timeout_s=90)
+        assert_complete(record, 15)
         assert not record.input_missing.any() and record.deadline_met.all()
         means[variant] = float(record.generations.mean())
         if variant:

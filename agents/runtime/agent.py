@@ -1,0 +1,328 @@
+"""The agent process: one robot's controller, in synchronous rounds with its neighbours.
+
+It needs only the run's endpoint, run id and robot index: it waits for the world's liveliness
+token, fetches the resolved scenario from the world's queryable, subscribes to its own state,
+its neighbours' states and their bests (nothing else), and declares `alive`; once it sees its
+neighbours' `alive` tokens (so they hold its subscriptions and it holds theirs) it declares
+`ready`. Each step it waits for the states at t_k, runs the controller with an exchange that
+publishes its plan of number l and waits for its neighbours' plans of the same number, and sends
+its report (input and record fields) to the world. In realtime, from its second step, an agent
+that stopped short of L generations goes on refining after that report and sends a final one
+(see `_refine`). Its rooms: `mailbox` (what it receives, its rounds), `clock` (the anytime
+stop), `faults` (seeded fault injection), `options` (how it keeps time).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import os
+import time
+
+import numpy as np
+import zenoh
+
+from agents.mpc.problem import step_problem
+from agents.mpc.solver import StepSolver, StepTiming, robot_rng, solve_step, start_step
+from agents.runtime.clock import GenerationClock
+from agents.runtime.faults import FaultyPublisher
+from agents.runtime.mailbox import Mailbox, ResyncError
+from agents.runtime.options import AgentOptions, resolved
+from world.model.plant import aged_plan
+from world.model.scenario import Scenario
+from world.model.steps import StepReport, StepResult, report_from_result
+from world.runtime.session import (
+    EXIT_BAD_INPUT,
+    EXIT_FAILED,
+    EXIT_OK,
+    EXIT_STOPPED,
+    Inbox,
+    Presence,
+    RunFailedError,
+    StopFlag,
+    StopRequestedError,
+    closing,
+    freeze_heap,
+    open_session,
+)
+from world.runtime.wire import (
+    DropCounter,
+    KeySpace,
+    WireError,
+    decode_scenario,
+    encode_best,
+    encode_report,
+)
+
+log = logging.getLogger("agent")
+
+REJOIN_WAIT_S = 1.0
+# Agents run below the world and the router (nice 0), which keep the clock and carry the
+# messages, and as SCHED_BATCH where Linux has it, so a woken agent does not preempt the one
+# computing (docs/decisions.md, "Agents at nice +5").
+AGENT_NICENESS = 5
+
+
+class RobotIndexError(Exception):
+    """The robot index is not one of the run's robots."""
+
+
+def fetch_scenario(
+    session: zenoh.Session, keys: KeySpace, drops: DropCounter, stop: StopFlag, deadline: float
+) -> Scenario:
+    """The resolved scenario from the world's queryable (whose token is already seen)."""
+    while time.perf_counter() < deadline:
+        stop.check()
+        for reply in session.get(keys.scenario(), timeout=1.0):
+            if reply.ok is None:
+                continue
+            try:
+                return decode_scenario(reply.ok.payload, run_id=keys.run_id)
+            except WireError as exc:
+                drops.drop(keys.scenario(), exc)
+    raise RunFailedError("no scenario from the world's queryable")
+
+
+def run_agent(
+    keys: KeySpace,
+    robot: int,
+    config: zenoh.Config,
+    *,
+    startup_timeout_s: float,
+    stop: StopFlag,
+    options: AgentOptions | None = None,
+) -> int:
+    """Run robot `robot` of the run until its end or a signal; the exit code."""
+    lower_priority()  # before Zenoh's threads start: they inherit it
+    try:
+        session = open_session(config, one_zenoh_thread=True)
+    except zenoh.ZError as exc:
+        log.error("cannot open a Zenoh session: %s", str(exc).split(" at ")[0])
+        return EXIT_FAILED
+    try:
+        with closing(session, log):
+            _run(session, keys, robot, startup_timeout_s, stop, options or AgentOptions())
+    except StopRequestedError as exc:
+        log.warning("stopped by %s", exc)
+        return EXIT_STOPPED
+    except RunFailedError as exc:
+        log.error("%s", exc)
+        return EXIT_FAILED
+    except RobotIndexError as exc:
+        log.error("%s", exc)
+        return EXIT_BAD_INPUT
+    return EXIT_OK
+
+
+def lower_priority() -> None:
+    """This process below the world and the router: AGENT_NICENESS, and SCHED_BATCH where
+    the system has it (neither needs a privilege)."""
+    try:
+        os.nice(AGENT_NICENESS)
+        if hasattr(os, "SCHED_BATCH"):
+            os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
+    except OSError as exc:
+        log.warning("cannot lower this agent's priority: %s", exc)
+
+
+def _run(
+    session: zenoh.Session,
+    keys: KeySpace,
+    robot: int,
+    startup_timeout_s: float,
+    stop: StopFlag,
+    options: AgentOptions,
+) -> None:
+    inbox, presence, drops = Inbox(), Presence(keys), DropCounter(log)
+    deadline = time.perf_counter() + startup_timeout_s
+    watch = session.liveliness().declare_subscriber(
+        keys.presence(), inbox.on_presence, history=True
+    )
+    while not presence.world:
+        event = inbox.get(stop, deadline)
+        if event is None:
+            raise RunFailedError(f"no world for run {keys.run_id!r} after {startup_timeout_s:g} s")
+        presence.update(event[1], event[2])
+    scenario = fetch_scenario(session, keys, drops, stop, deadline)
+    if not 0 <= robot < scenario.robot_count:
+        last = scenario.robot_count - 1
+        raise RobotIndexError(f"--robot: run {keys.run_id!r} has robots 0..{last}, got {robot}")
+    options = resolved(options, scenario)
+
+    mailbox = Mailbox(
+        robot=robot,
+        scenario=scenario,
+        keys=keys,
+        inbox=inbox,
+        presence=presence,
+        drops=drops,
+        stop=stop,
+        options=options,
+    )
+    neighbors = scenario.neighbors[robot]
+    known = (robot, *neighbors)
+    subscribers = [
+        session.declare_subscriber(
+            keys.state(j),
+            (inbox.on_timed_sample if j == robot else inbox.on_sample)(("state", j)),
+        )
+        for j in known
+    ] + [session.declare_subscriber(keys.best(i), inbox.on_sample(("best", i))) for i in neighbors]
+    block = zenoh.CongestionControl.BLOCK
+    # Realtime rounds take bests up to max_lag generations old, so a best may wait for Zenoh's
+    # batching (up to transport/link/tx/queue/batching/time_limit, 1 ms) rather than wake the Zenoh
+    # thread for every put. Lockstep rounds wait for each best: there it is sent at once.
+    express = options.mode != "realtime"
+    best_pub = FaultyPublisher(
+        session.declare_publisher(keys.best(robot), congestion_control=block, express=express),
+        scenario,
+        robot,
+    )
+    report_pub = session.declare_publisher(
+        keys.report(robot), congestion_control=block, express=True
+    )
+    alive = session.liveliness().declare_token(keys.alive_robot(robot))
+    # A restarted robot's neighbours may be dead: it waits for them only briefly.
+    until = time.perf_counter() + REJOIN_WAIT_S if options.rejoin else deadline
+    done = mailbox.wait_for(lambda: all(i in presence.alive for i in neighbors), until)
+    if not done and not options.rejoin:
+        missing = sorted(set(neighbors) - presence.alive)
+        raise RunFailedError(f"neighbours {missing} not alive after {startup_timeout_s:g} s")
+    warm_up(scenario, robot)
+    freeze_heap()
+    ready = session.liveliness().declare_token(keys.ready_robot(robot))
+    try:
+        _steps(scenario, robot, mailbox, best_pub, report_pub)
+    finally:
+        best_pub.close()
+        if drops.bad:  # stale ones are expected: in realtime every step ends with some
+            log.warning("%s", drops.summary())
+        for entity in (ready, alive, best_pub.publisher, report_pub, *subscribers, watch):
+            entity.undeclare()
+
+
+def _steps(
+    scenario: Scenario,
+    robot: int,
+    mailbox: Mailbox,
+    best_pub: FaultyPublisher,
+    report_pub: zenoh.Publisher,
+) -> None:
+    """Steps as the world's states come: the roster says whether to compute one; a state of a
+    later step mid-step means the world went on without this robot (it joins the newest)."""
+    known = (robot, *scenario.neighbors[robot])
+    horizon = scenario.mpc.horizon_steps
+    previous = np.zeros((1, horizon, 2))
+    previous_step = -1
+    rngs = [robot_rng(scenario.run.seed, robot)]
+    options = mailbox.options
+    clock = GenerationClock() if options.mode == "realtime" else None
+    refine = clock is not None and options.refine
+    while True:
+        own = mailbox.begin_step()
+        k = own.k
+        if k >= scenario.step_count:
+            return  # the states at t_K: the world has applied the last step
+        if own.roster is not None and not own.roster[robot]:
+            mailbox.next_step()  # not (yet) waited for: rejoin at a later step
+            continue
+        mailbox.in_step = True
+        if previous_step >= 0 and k - previous_step > 1:  # missed steps: the world ran the tail
+            previous = aged_plan(previous, k - previous_step - 1)
+        try:
+            states = mailbox.wait_states(known)
+            problem = step_problem(scenario, k, states, (robot,))
+
+            def publish(number: int, plan: np.ndarray, k: int = k) -> None:
+                best_pub.put(encode_best(k, number, robot, plan))
+
+            timing = StepTiming()
+            exchange = mailbox.exchange(publish)
+            stop_early = None
+            if clock is not None:
+                clock.begin(mailbox.deadline, tick=mailbox.deadline + options.margin_s)
+                exchange, stop_early = clock.timed(exchange), clock.stop_early
+            search = start_step(scenario, problem, previous, rngs, exchange, timing=timing)
+            search.run(stop_early)  # one search, which may go on after the report
+            result = search.result()
+        except ResyncError:
+            log.warning("step %d abandoned: the world is at a later step", k)
+            continue
+        previous, previous_step = result.plan, k
+        # Met: the report leaves before the world's tick (the deadline is margin_s ahead of it).
+        met = mailbox.deadline is None or time.perf_counter() <= mailbox.deadline + options.margin_s
+        go_on = refine and not search.complete and clock.can_refine()
+        report = _report(
+            k, robot, result, timing, mailbox, best_pub, deadline_met=met, final=not go_on
+        )
+        report_pub.put(encode_report(report))
+        if clock is not None:
+            clock.reported()
+        if go_on:
+            refined = _refine(search, clock, mailbox)
+            if refined is not None:
+                report = _report(k, robot, refined, timing, mailbox, best_pub, deadline_met=met)
+                report_pub.put(encode_report(report))
+                if time.perf_counter() < clock.tick:  # else the world applies the first one
+                    previous = refined.plan
+        mailbox.next_step()
+
+
+def _refine(search: StepSolver, clock: GenerationClock, mailbox: Mailbox) -> StepResult | None:
+    """Go on with a step already reported until its generations are done or the tick is too
+    near: the refined answer, or None if the world's next step came first.
+
+    At the agent's own priority: a starved thread that holds the GIL would also hold up the
+    agent's callbacks (docs/decisions.md, "Refinement after the report")."""
+    mailbox.refining = True
+    clock.resume()
+    try:
+        search.run(clock.stop_refining)
+    except ResyncError:
+        return None
+    finally:
+        mailbox.refining = False
+    return search.result()
+
+
+def warm_up(scenario: Scenario, robot: int) -> None:
+    """Load the compiled kernels before the run starts: one throwaway step of two generations
+    (its own random stream; the robot's stream is untouched)."""
+    if scenario.mpc.optimizer != "ccpso":
+        return
+    short = dataclasses.replace(scenario, ccpso=dataclasses.replace(scenario.ccpso, generations=2))
+    problem = step_problem(short, 0, np.array(short.initial), (robot,))
+    width = short.neighbor_table()[0].shape[1]
+    horizon = short.mpc.horizon_steps
+
+    def no_neighbours(number: int, plans: np.ndarray) -> np.ndarray:
+        return np.zeros((1, width, horizon, 2))
+
+    rng = [np.random.default_rng(0)]
+    solve_step(short, problem, np.zeros((1, horizon, 2)), rng, no_neighbours)
+
+
+def _report(
+    k: int,
+    robot: int,
+    result: StepResult,
+    timing: StepTiming,
+    mailbox: Mailbox,
+    best_pub: FaultyPublisher,
+    *,
+    deadline_met: bool,
+    final: bool = True,
+) -> StepReport:
+    return report_from_result(
+        result,
+        0,
+        k=k,
+        robot=robot,
+        compute_s=timing.compute_s,
+        deadline_met=deadline_met,
+        stale_bests=mailbox.stale,
+        dropped_messages=mailbox.drops.total,
+        injected_drops=best_pub.drops,
+        injected_delays=best_pub.delays,
+        final=final,
+    )

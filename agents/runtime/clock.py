@@ -1,0 +1,83 @@
+"""The anytime clock of real time: when an agent stops its generations, and when it refines."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from agents.mpc.solver import Exchange
+
+# A generation that would end past the deadline at this multiple of the slowest one is not
+# started.
+GENERATION_SAFETY = 1.5
+# Realtime refinement (after the report at the safe stop): the final report should be at the
+# world by its tick; one that is not is ignored (the first one was applied).
+REFINE_MARGIN_S = 0.005
+FINISH_WINDOW = 5  # steps over which the time to finish a step is remembered
+
+
+class GenerationClock:
+    """The anytime stop: no generation starts that would not end, and leave time to finish the
+    step, before the deadline. A generation's cost is the slowest of the step so far, with a
+    safety factor; finishing (the final evaluation, encoding and sending the report) is the
+    slowest of the last steps' finishes, which on a crowded machine is several milliseconds."""
+
+    def __init__(self, finish_s: float = 0.0) -> None:
+        self.deadline: float | None = None
+        self.tick: float | None = None
+        self.finish_s = finish_s
+        self._finishes: list[float] = []
+        self.last = 0.0
+        self.slowest_s = 0.0
+        self.stopped_at: float | None = None
+
+    def begin(self, deadline: float | None, *, tick: float | None = None) -> None:
+        """A step begins: its deadline, and the world's tick that ends it."""
+        self.deadline = deadline
+        self.tick = tick
+        self.last = time.perf_counter()
+        self.slowest_s = 0.0
+        self.stopped_at = None
+
+    def timed(self, exchange: Exchange) -> Exchange:
+        def timed_exchange(number: int, plans: np.ndarray) -> np.ndarray:
+            out = exchange(number, plans)
+            now = time.perf_counter()
+            if number > 0:
+                self.slowest_s = max(self.slowest_s, now - self.last)
+            self.last = now
+            return out
+
+        return timed_exchange
+
+    def stop_early(self, generation: int) -> bool:
+        if self.deadline is None:
+            return False
+        now = time.perf_counter()
+        if now + GENERATION_SAFETY * self.slowest_s + self.finish_s > self.deadline:
+            self.stopped_at = now
+            return True
+        return False
+
+    def can_refine(self) -> bool:
+        """Time for one more generation, and a final report, before the tick, in a step after
+        the agent's first: in its first no finish has been timed yet, for it or for the others
+        (docs/decisions.md, "Refinement after the report")."""
+        return bool(self._finishes) and not self.stop_refining(0)
+
+    def resume(self) -> None:
+        """Refinement begins: the first generation's time counts from now, not from the stop."""
+        self.last = time.perf_counter()
+
+    def stop_refining(self, generation: int) -> bool:
+        if self.tick is None:
+            return True
+        spare_s = GENERATION_SAFETY * self.slowest_s + self.finish_s + REFINE_MARGIN_S
+        return time.perf_counter() + spare_s > self.tick
+
+    def reported(self) -> None:
+        """The step's report is sent: learn how long finishing took (last FINISH_WINDOW)."""
+        started = self.stopped_at if self.stopped_at is not None else self.last
+        self._finishes = [*self._finishes[-(FINISH_WINDOW - 1) :], time.perf_counter() - started]
+        self.finish_s = max(self._finishes)

@@ -1,0 +1,319 @@
+"""What an agent has received, and its rounds: states by step, neighbours' bests by number.
+
+The Mailbox decodes each event from the agent's Inbox (states, bests, presence), keeps what
+the current step needs, and gives the solver its exchange: publish this robot's plan of number
+l, wait for the neighbours' plans of the same number (or, in real time, their newest within a
+bounded lag), and hand them over.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from agents.mpc.solver import Exchange
+from agents.runtime.options import AgentOptions
+from world.model.plant import aged_plan
+from world.model.scenario import Scenario
+from world.runtime.session import Event, Inbox, Presence, RunFailedError, StopFlag
+from world.runtime.wire import (
+    DropCounter,
+    KeySpace,
+    Limits,
+    StateMessage,
+    WireError,
+    decode_best,
+    decode_state,
+)
+
+log = logging.getLogger("agent")
+
+
+class ResyncError(Exception):
+    """This robot's state for a later step arrived mid-step (it froze, or overran its
+    deadline, and the world went on): abandon the step and join the newest one."""
+
+
+class Mailbox:
+    """What robot j has received: the states of its current step (and later ones), its
+    neighbours' bests of the current step by number, and each neighbour's newest best (of this
+    step or an earlier one)."""
+
+    def __init__(
+        self,
+        *,
+        robot: int,
+        scenario: Scenario,
+        keys: KeySpace,
+        inbox: Inbox,
+        presence: Presence,
+        drops: DropCounter,
+        stop: StopFlag,
+        options: AgentOptions | None = None,
+    ) -> None:
+        self.robot = robot
+        self.neighbors = scenario.neighbors[robot]
+        self.keys = keys
+        self.limits = Limits.of(scenario)
+        self.inbox = inbox
+        self.presence = presence
+        self.drops = drops
+        self.stop = stop
+        self.options = options or AgentOptions()
+        self.nbr_index, self.nbr_weight = scenario.neighbor_table()
+        self.dt_s = scenario.run.dt_s
+        self.any_number = range(0, self.limits.generations + 1)
+        self.step = 0
+        self.number = 0
+        self.in_step = False  # between the step's states and its report
+        self.state_msgs: dict[int, dict[int, StateMessage]] = {}
+        self.arrival: dict[int, float] = {}  # step -> when this robot's own state came
+        self.newest_own_step = -1  # of this robot's states received: one later than step resyncs
+        self.known_states: dict[int, np.ndarray] = {}
+        self.roster: np.ndarray | None = None
+        self._participants: list[int] | None = None  # cached until the roster or presence changes
+        self.bests: dict[tuple[int, int], np.ndarray] = {}
+        self.newest: dict[int, tuple[int, int, np.ndarray]] = {}  # i -> (k, l, plan), k <= step
+        self.next_bests: list[tuple[int, int, np.ndarray]] = []  # (l, i, plan) of step + 1
+        self.stale = 0  # neighbour bests used older than a round asked for, this step
+        self.refining = False  # after the step's first report: rounds do not wait
+        self.deadline: float | None = None
+        self.world_gone_at: float | None = None
+
+    @property
+    def open_window(self) -> bool:
+        """Any exchange number of the step is accepted (rounds that may time out)."""
+        return self.options.round_budget_s is not None or self.options.mode == "realtime"
+
+    def wait_for(self, done: Callable[[], bool], until: float | None = None) -> bool:
+        """Handle events until done() (True) or `until` passes (False)."""
+        while not done():
+            if self.in_step and self.newest_own_step > self.step:
+                raise ResyncError
+            if self.world_gone_at is not None:
+                gone_s = time.perf_counter() - self.world_gone_at
+                if gone_s > self.options.world_grace_s:
+                    raise RunFailedError(f"the world left the run during step {self.step}")
+            wake = until
+            if self.world_gone_at is not None:
+                grace_end = self.world_gone_at + self.options.world_grace_s + 0.01
+                wake = grace_end if wake is None else min(wake, grace_end)
+            event = self.inbox.get(self.stop, wake)
+            if event is not None:
+                self.handle(event)
+            elif until is not None and time.perf_counter() >= until:
+                return done()
+        return True
+
+    def begin_step(self) -> StateMessage:
+        """Wait for this robot's state of the current step or a later one (the newest wins:
+        a robot that fell behind joins the world's present step)."""
+        self.wait_for(lambda: any(self.robot in got for got in self.state_msgs.values()))
+        k = max(k for k, got in self.state_msgs.items() if self.robot in got)
+        for old in [s for s in self.state_msgs if s < k]:
+            del self.state_msgs[old]
+        if k != self.step:
+            self.step = k
+            self.bests = {}
+        own = self.state_msgs[k][self.robot]
+        self.roster = own.roster
+        self._participants = None
+        self.deadline = None
+        if self.options.mode == "realtime":
+            dt_s = self.dt_s
+            tick = self.arrival.get(k, time.perf_counter()) - own.since_tick_s
+            self.deadline = tick + dt_s - self.options.margin_s
+        return own
+
+    def wait_states(self, robots: tuple[int, ...]) -> np.ndarray:
+        """(M, 3) true states at t_k: the rows of `robots` known, the others NaN. Realtime: a
+        neighbour's state not in within a round budget is its last known one."""
+        got = self.state_msgs.setdefault(self.step, {})
+        until = None
+        if self.options.mode == "realtime":
+            until = time.perf_counter() + (self.options.round_budget_s or 0.0)
+        self.wait_for(lambda: all(j in got for j in robots), until)
+        states = np.full((self.limits.robots, 3), np.nan)
+        for j in robots:
+            if j in got:
+                states[j] = got[j].state
+            elif j in self.known_states:
+                states[j] = self.known_states[j]
+            else:  # never heard of: wait, it comes with every step
+                self.wait_for(lambda j=j: j in got)
+                states[j] = got[j].state
+        return states
+
+    def participants(self) -> list[int]:
+        """The neighbours whose bests this step's rounds wait for."""
+        if self._participants is None:
+            self._participants = [
+                i
+                for i in self.neighbors
+                if (self.roster is None or self.roster[i]) and i in self.presence.alive
+            ]
+        return self._participants
+
+    def exchange(self, publish: Callable[[int, np.ndarray], None]) -> Exchange:
+        """The controller's exchange for this robot alone (batch B = 1)."""
+        nbr_index, nbr_weight = self.nbr_index[self.robot], self.nbr_weight[self.robot]
+        width = len(nbr_index)
+        budget_s = self.options.round_budget_s
+        max_lag = self.options.max_lag
+        newest_number = self.step_newest_number
+
+        def exchange(number: int, plans: np.ndarray) -> np.ndarray:
+            self.number = number
+            publish(number, plans[0])
+            until = None
+            if budget_s is not None:
+                until = time.perf_counter() + budget_s
+            if self.deadline is not None:
+                until = self.deadline if until is None else min(until, self.deadline)
+            if self.refining:  # the step's rounds are over: take what has come
+                until = time.perf_counter()
+            if max_lag is None:
+                self.wait_for(
+                    lambda: all((number, i) in self.bests for i in self.participants()), until
+                )
+                plan_of, wanted = self._plan_of, number
+            else:
+                wanted = max(0, number - max_lag)
+                self.drain()
+                self.wait_for(
+                    lambda: all(newest_number(i) >= wanted for i in self.participants()), until
+                )
+                plan_of = self._newest_plan_of
+            out = np.zeros((1, width, *plans.shape[1:]))
+            for slot in range(width):
+                if nbr_weight[slot] > 0:  # padding slots stay zero
+                    out[0, slot] = plan_of(int(nbr_index[slot]), wanted)
+            self.number = number + 1
+            return out
+
+        return exchange
+
+    def step_newest_number(self, i: int) -> int:
+        """The number of neighbour i's newest best of this step; -1 before its first."""
+        got = self.newest.get(i)
+        return got[1] if got is not None and got[0] == self.step else -1
+
+    def _plan_of(self, i: int, number: int) -> np.ndarray:
+        """Neighbour i's plan of `number`, or else the newest it has (stale)."""
+        plan = self.bests.pop((number, i), None)
+        if plan is not None:
+            return plan
+        self.stale += 1
+        return self._newest_known(i)
+
+    def _newest_plan_of(self, i: int, wanted: int) -> np.ndarray:
+        """Neighbour i's newest plan of this step (stale when its number is below `wanted`), or
+        else the newest it has."""
+        got = self.newest.get(i)
+        if got is not None and got[0] == self.step and got[1] >= wanted:
+            return got[2]
+        self.stale += 1
+        return self._newest_known(i)
+
+    def _newest_known(self, i: int) -> np.ndarray:
+        """Neighbour i's newest plan: of this step, or the tail of an earlier step's, shifted
+        as the world shifts a silent robot's plan (zeros when it never sent one)."""
+        newest = self.newest.get(i)
+        if newest is None:
+            return np.zeros((self.limits.horizon_steps, 2))
+        k, _, plan = newest
+        return aged_plan(plan, self.step - k)
+
+    def next_step(self) -> None:
+        self.state_msgs.pop(self.step, None)
+        self.arrival.pop(self.step, None)
+        self.step += 1
+        self.number = 0
+        self.stale = 0
+        self.in_step = False
+        self.bests = {}
+        for number, i, plan in self.next_bests:
+            self.bests[(number, i)] = plan
+            self._note_newest(i, number, plan)
+        self.next_bests = []
+
+    def _note_newest(self, i: int, number: int, plan: np.ndarray) -> None:
+        """Neighbour i's best of this step, number `number`: its newest if it is the latest."""
+        got = self.newest.get(i)
+        if got is None or got[0] < self.step or number > got[1]:
+            self.newest[i] = (self.step, number, plan)
+
+    def drain(self) -> None:
+        """Handle every event already queued, but of several bests from one neighbour decode
+        only the last (the newest: each sender's bests come in order), or, when that is of the
+        next step or is dropped, the last before it that is of this step. A lagging round uses
+        each neighbour's newest best, so the others would be decoded for nothing."""
+        queued: dict[int, list[Event]] = {}
+        while (event := self.inbox.poll()) is not None:
+            kind, tag, _ = event
+            if kind == "data" and tag[0] == "best":
+                queued.setdefault(tag[1], []).append(event)
+            else:
+                self.handle(event)
+        for events in queued.values():
+            for event in reversed(events):
+                if self.handle(event):
+                    break
+
+    def handle(self, event: Event) -> bool:
+        """Apply one event; True when it was a best of this step, taken."""
+        kind, tag, value = event
+        if kind == "presence":
+            left = self.presence.update(tag, value)
+            self._participants = None
+            if left == "world":
+                self.world_gone_at = time.perf_counter()
+            elif self.presence.world:
+                self.world_gone_at = None
+            if left is not None and left != "world":
+                log.info("%s left the run during step %d", left, self.step)
+            return False
+        received_s = None
+        if kind == "timed":
+            value, received_s = value
+        what, sender = tag
+        try:
+            if what == "state":
+                msg = decode_state(
+                    value, robot=sender, limits=self.limits, step=self.step, later=True
+                )
+                got = self.state_msgs.setdefault(msg.k, {})
+                if sender in got:
+                    raise WireError(f"a second state for step {msg.k}")
+                got[sender] = msg
+                self.known_states[sender] = msg.state
+                if sender == self.robot:  # the deadline counts from when the state came
+                    self.arrival[msg.k] = time.perf_counter() if received_s is None else received_s
+                    self.newest_own_step = max(self.newest_own_step, msg.k)
+            else:
+                window = self.open_window
+                numbers = self.any_number if window else range(self.number, self.number + 2)
+                best = decode_best(
+                    value,
+                    robot=sender,
+                    limits=self.limits,
+                    step=self.step,
+                    numbers=numbers,
+                    ahead=1 if window else 0,
+                )
+                if best.k > self.step:
+                    self.next_bests.append((best.number, sender, best.plan))
+                    return False
+                if (best.number, sender) in self.bests:
+                    raise WireError(f"a second best of number {best.number}")
+                self._note_newest(sender, best.number, best.plan)
+                if best.number >= self.number:
+                    self.bests[(best.number, sender)] = best.plan
+                return True
+        except WireError as exc:  # a stale one was sent before its sender knew the step ended
+            key = self.keys.state(sender) if what == "state" else self.keys.best(sender)
+            self.drops.drop(key, exc)
+        return False
