@@ -39,6 +39,7 @@ from world.model.record import RunRecord
 from world.model.scenario import Scenario, ScenarioError, check_faults
 from world.model.steps import StepTelemetry
 from world.runtime.host_cpu import describe_shares, step_shares_percent
+from world.runtime.options import add_run_option_arguments, run_options_from_args
 from world.runtime.session import (
     DEFAULT_LEASE_S,
     DEFAULT_PREFIX,
@@ -47,9 +48,7 @@ from world.runtime.session import (
     EXIT_STOPPED,
     Presence,
     StopFlag,
-    check_agent_timing,
     check_endpoint,
-    check_lead_in,
     check_lease,
     session_config,
 )
@@ -110,48 +109,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="seconds for every process to be ready (default: 60, or 3 per robot past 20: "
         "each agent process needs about 1.3 CPU-s to start)",
     )
-    group.add_argument(
-        "--mode",
-        choices=("lockstep", "realtime"),
-        default="lockstep",
-        help="lockstep: a step when every live robot has reported (deterministic); realtime: "
-        "the world ticks every dt, agents stop at the deadline (default: %(default)s)",
-    )
+    add_run_option_arguments(group)
     group.add_argument(
         "--lease",
         type=float,
         default=DEFAULT_LEASE_S,
         metavar="SECONDS",
         help="a silent (frozen) process counts as gone after this (default: %(default)s)",
-    )
-    group.add_argument(
-        "--margin", type=float, metavar="SECONDS", help="realtime: agents stop this early"
-    )
-    group.add_argument(
-        "--lead-in",
-        type=float,
-        metavar="SECONDS",
-        help="realtime: step 0's states go out this long before its tick, while the robots "
-        "stand still (default: one control period; see python -m world --help)",
-    )
-    group.add_argument(
-        "--round-budget",
-        type=float,
-        metavar="SECONDS",
-        help="longest wait for a neighbour's best in a round (see python -m agents --help)",
-    )
-    group.add_argument(
-        "--max-lag",
-        type=int,
-        metavar="GENERATIONS",
-        help="realtime: how many generations old a neighbour's best may be before a round "
-        "waits for it (see python -m agents --help)",
-    )
-    group.add_argument(
-        "--no-refine",
-        action="store_true",
-        help="realtime: agents end each step at their report (default: they go on refining "
-        "until just before the tick; see python -m agents --help)",
     )
     group.add_argument(
         "--restart",
@@ -278,35 +242,23 @@ def main(argv: list[str] | None = None) -> int:
     if not args.startup_timeout > 0:
         fail(f"--startup-timeout: must be > 0, got {args.startup_timeout}")
     try:
-        check_agent_timing(args.margin, args.round_budget, args.max_lag, args.mode)
-        check_lead_in(args.lead_in, args.mode)
+        options = run_options_from_args(args)
         keys = KeySpace(args.run_id or new_run_id(), args.prefix)
         network = Network.from_args(
             args, robots=scenario.robot_count, lease_s=check_lease(args.lease)
         )
     except WireError as exc:
         fail(str(exc))
-    timing = ["--mode", args.mode, "--lease", f"{args.lease:g}"]
-    agent_timing = list(timing)
-    world_timing = list(timing)
-    if args.lead_in is not None:
-        world_timing += ["--lead-in", f"{args.lead_in:g}"]
-    if args.margin is not None:
-        agent_timing += ["--margin", f"{args.margin:g}"]
-    if args.round_budget is not None:
-        agent_timing += ["--round-budget", f"{args.round_budget:g}"]
-    if args.max_lag is not None:
-        agent_timing += ["--max-lag", str(args.max_lag)]
-    if args.no_refine:
-        agent_timing.append("--no-refine")
+    lease = ["--lease", f"{args.lease:g}"]
+    world_argv = [*options.world_argv(), *lease]
     return run_distributed(
         scenario,
         keys,
         network,
         args.out,
         args.startup_timeout,
-        world_options=world_timing,
-        agent_options=agent_timing,
+        world_options=world_argv,
+        agent_options=lease,
         restart=args.restart,
         viz=viz,
     )
@@ -616,10 +568,7 @@ def _supervise(
                 for name in failed:
                     print(f"\nwarning: {children.describe(name)}", file=sys.stderr)
                     if restart and restarts < MAX_RESTARTS:
-                        module, options = children.commands[name]
-                        if "--rejoin" not in options:
-                            options = [*options, "--rejoin"]
-                        children.start(name, module, options)
+                        children.start(name, *children.commands[name])
                         restarts += 1
                         print(f"restarted {name} (pid {children.procs[name].pid})", file=sys.stderr)
                     else:

@@ -25,6 +25,7 @@ from agents.runtime.clock import REFINE_MARGIN_S, GenerationClock
 from agents.runtime.options import AgentOptions
 from world.model.record import RunRecord
 from world.model.scenario import default_scenario
+from world.runtime.options import RunOptions
 from world.runtime.process import World
 from world.runtime.session import StopFlag
 from world.runtime.wire import KeySpace, StepReport, encode_report, new_run_id
@@ -74,7 +75,12 @@ ROBOTS = 3
 
 
 def world_of() -> World:
-    world = World(default_scenario(ROBOTS), KeySpace(new_run_id()), StopFlag(), mode="realtime")
+    world = World(
+        default_scenario(ROBOTS),
+        KeySpace(new_run_id()),
+        StopFlag(),
+        options=RunOptions(mode="realtime"),
+    )
     world.running = True
     return world
 

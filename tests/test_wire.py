@@ -13,6 +13,7 @@ import pytest
 
 from world.model.scenario import scenario_from_dict
 from world.model.steps import StepTelemetry
+from world.runtime.options import RunOptions
 from world.runtime.session import check_endpoint, session_config
 from world.runtime.wire import (
     _TELEMETRY_ARRAYS,
@@ -30,6 +31,7 @@ from world.runtime.wire import (
     decode_best,
     decode_report,
     decode_scenario,
+    decode_served_run,
     decode_state,
     decode_telemetry,
     encode_best,
@@ -214,6 +216,23 @@ def test_scenario_round_trip() -> None:
     assert got == SCENARIO
     with pytest.raises(WireError, match="run_id"):
         decode_scenario(encode_scenario(SCENARIO, "r1"), run_id="r2")
+
+
+def test_the_run_options_travel_with_the_scenario_and_are_checked() -> None:
+    options = RunOptions(mode="realtime", lead_in_s=0.5, max_lag=2, refine=False)
+    served = decode_served_run(
+        encode_scenario(SCENARIO, "r1", options.to_wire(), running=True), run_id="r1"
+    )
+    assert served.scenario == SCENARIO and served.running is True
+    assert RunOptions.from_wire(served.options) == options
+    assert decode_served_run(encode_scenario(SCENARIO, "r1"), run_id="r1").options is None
+    bad = {**options.to_wire(), "margin_s": float("nan")}
+    with pytest.raises(WireError, match="--margin"):
+        RunOptions.from_wire(bad)
+    with pytest.raises(WireError, match="options"):
+        RunOptions.from_wire({**options.to_wire(), "extra": 1})
+    with pytest.raises(WireError, match="max-lag: only with --mode realtime"):
+        RunOptions.from_wire({**RunOptions().to_wire(), "max_lag": 3})
 
 
 # ---------------------------------------------------------------------------------------------

@@ -1,4 +1,4 @@
-"""`python -m world`: the world process of a distributed run (see world/process.py)."""
+"""`python -m world`: the world process of a distributed run (world/runtime/process.py)."""
 
 from __future__ import annotations
 
@@ -15,14 +15,14 @@ from world.model.scenario import (
     scenario_from_json,
     with_overrides,
 )
-from world.runtime.process import MODES, run_world
+from world.runtime.options import add_run_option_arguments, run_options_from_args
+from world.runtime.process import run_world
 from world.runtime.session import (
     DEFAULT_ENDPOINT,
     EXIT_BAD_INPUT,
     StopFlag,
     add_session_arguments,
     check_endpoint,
-    check_lead_in,
     config_from_args,
     setup_logging,
 )
@@ -41,6 +41,9 @@ def build_parser() -> argparse.ArgumentParser:
         type=Path,
         help="TOML scenario, or the JSON of a resolved one (default: the paper's)",
     )
+    parser.add_argument(
+        "--robots", type=int, help="no --scenario: a default N-robot scenario (polygon, ring)"
+    )
     parser.add_argument("--seed", type=int, help="override run.seed")
     parser.add_argument("--duration", type=float, help="override run.duration_s (seconds)")
     parser.add_argument("--out", type=Path, default=Path("run.npz"), help="run record (.npz)")
@@ -52,20 +55,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--startup-timeout", type=float, default=60.0, help="seconds to wait for the agents"
     )
-    parser.add_argument(
-        "--mode",
-        choices=MODES,
-        default="lockstep",
-        help="lockstep: apply a step when every live robot has reported; realtime: tick on the "
-        "wall clock every dt (default: %(default)s)",
-    )
-    parser.add_argument(
-        "--lead-in",
-        type=float,
-        metavar="SECONDS",
-        help="realtime: step 0's states go out this long before its tick, while the robots "
-        "stand still (default: one control period; at most 10)",
-    )
+    add_run_option_arguments(parser)
     parser.add_argument(
         "--wait-viz",
         type=float,
@@ -84,8 +74,10 @@ def fail(message: str) -> NoReturn:
 
 def read_scenario(args: argparse.Namespace) -> Scenario:
     try:
+        if args.scenario is not None and args.robots is not None:
+            raise ScenarioError("give --scenario or --robots, not both")
         if args.scenario is None:
-            scenario = default_scenario()
+            scenario = default_scenario(5 if args.robots is None else args.robots)
         elif args.scenario.suffix == ".json":
             try:
                 text = args.scenario.read_text()
@@ -110,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
     if not 0 <= args.wait_viz <= 600:
         fail(f"--wait-viz: must be in [0, 600] seconds, got {args.wait_viz}")
     try:
-        check_lead_in(args.lead_in, args.mode)
+        options = run_options_from_args(args)
         keys = KeySpace(args.run_id, args.prefix)
         if args.router is not None:
             check_endpoint(args.router)
@@ -120,7 +112,13 @@ def main(argv: list[str] | None = None) -> int:
     except WireError as exc:
         fail(str(exc))
     stop = StopFlag().install()
-    log.debug("run %s: %d robots, %d steps", keys.run_id, scenario.robot_count, scenario.step_count)
+    log.debug(
+        "run %s: %d robots, %d steps, %s",
+        keys.run_id,
+        scenario.robot_count,
+        scenario.step_count,
+        options.mode,
+    )
     return run_world(
         scenario,
         keys,
@@ -128,9 +126,8 @@ def main(argv: list[str] | None = None) -> int:
         args.out,
         startup_timeout_s=args.startup_timeout,
         stop=stop,
-        mode=args.mode,
+        options=options,
         wait_viz_s=args.wait_viz,
-        lead_in_s=args.lead_in,
     )
 
 

@@ -27,10 +27,11 @@ from agents.mpc.solver import StepSolver, StepTiming, robot_rng, solve_step, sta
 from agents.runtime.clock import GenerationClock
 from agents.runtime.faults import FaultyPublisher
 from agents.runtime.mailbox import Mailbox, ResyncError
-from agents.runtime.options import AgentOptions, resolved
+from agents.runtime.options import agent_options
 from world.model.plant import aged_plan
 from world.model.scenario import Scenario
 from world.model.steps import StepReport, StepResult, report_from_result
+from world.runtime.options import RunOptions
 from world.runtime.session import (
     EXIT_BAD_INPUT,
     EXIT_FAILED,
@@ -48,8 +49,9 @@ from world.runtime.session import (
 from world.runtime.wire import (
     DropCounter,
     KeySpace,
+    ServedRun,
     WireError,
-    decode_scenario,
+    decode_served_run,
     encode_best,
     encode_report,
 )
@@ -69,15 +71,18 @@ class RobotIndexError(Exception):
 
 def fetch_scenario(
     session: zenoh.Session, keys: KeySpace, drops: DropCounter, stop: StopFlag, deadline: float
-) -> Scenario:
-    """The resolved scenario from the world's queryable (whose token is already seen)."""
+) -> ServedRun:
+    """The resolved scenario and the run's options from the world's queryable (whose token is
+    already seen)."""
     while time.perf_counter() < deadline:
         stop.check()
         for reply in session.get(keys.scenario(), timeout=1.0):
             if reply.ok is None:
                 continue
             try:
-                return decode_scenario(reply.ok.payload, run_id=keys.run_id)
+                served = decode_served_run(reply.ok.payload, run_id=keys.run_id)
+                RunOptions.from_wire(served.options)  # the checks: a bad map is dropped too
+                return served
             except WireError as exc:
                 drops.drop(keys.scenario(), exc)
     raise RunFailedError("no scenario from the world's queryable")
@@ -90,9 +95,12 @@ def run_agent(
     *,
     startup_timeout_s: float,
     stop: StopFlag,
-    options: AgentOptions | None = None,
+    world_grace_s: float = 3.0,
 ) -> int:
-    """Run robot `robot` of the run until its end or a signal; the exit code."""
+    """Run robot `robot` of the run until its end or a signal; the exit code.
+
+    world_grace_s: how long the world's token may be gone (a link lost and coming back)
+    before this agent gives up."""
     lower_priority()  # before Zenoh's threads start: they inherit it
     try:
         session = open_session(config, one_zenoh_thread=True)
@@ -101,7 +109,7 @@ def run_agent(
         return EXIT_FAILED
     try:
         with closing(session, log):
-            _run(session, keys, robot, startup_timeout_s, stop, options or AgentOptions())
+            _run(session, keys, robot, startup_timeout_s, stop, world_grace_s)
     except StopRequestedError as exc:
         log.warning("stopped by %s", exc)
         return EXIT_STOPPED
@@ -131,7 +139,7 @@ def _run(
     robot: int,
     startup_timeout_s: float,
     stop: StopFlag,
-    options: AgentOptions,
+    world_grace_s: float,
 ) -> None:
     inbox, presence, drops = Inbox(), Presence(keys), DropCounter(log)
     deadline = time.perf_counter() + startup_timeout_s
@@ -143,11 +151,17 @@ def _run(
         if event is None:
             raise RunFailedError(f"no world for run {keys.run_id!r} after {startup_timeout_s:g} s")
         presence.update(event[1], event[2])
-    scenario = fetch_scenario(session, keys, drops, stop, deadline)
+    served = fetch_scenario(session, keys, drops, stop, deadline)
+    scenario = served.scenario
     if not 0 <= robot < scenario.robot_count:
         last = scenario.robot_count - 1
         raise RobotIndexError(f"--robot: run {keys.run_id!r} has robots 0..{last}, got {robot}")
-    options = resolved(options, scenario)
+    options = agent_options(
+        RunOptions.from_wire(served.options),
+        scenario,
+        world_grace_s=world_grace_s,
+        rejoin=served.running,
+    )
 
     mailbox = Mailbox(
         robot=robot,

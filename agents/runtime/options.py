@@ -1,4 +1,4 @@
-"""How an agent keeps time: its options and their defaults, defined once."""
+"""How an agent keeps time: the run's options (served by the world) resolved for its mode."""
 
 from __future__ import annotations
 
@@ -6,16 +6,12 @@ import dataclasses
 from dataclasses import dataclass
 
 from world.model.scenario import Scenario
-
-# Realtime: the report must be at the world before its tick; this covers finishing the step,
-# encoding and sending the report, and scheduling noise on a loaded machine.
-DEFAULT_MARGIN_S = 0.03
-# A round waits this long for a neighbour's best (realtime, or lockstep with faults).
-DEFAULT_ROUND_BUDGET_S = 0.01
-# Realtime: a round goes on without waiting while each neighbour's newest best of the step is
-# at most this many generations older than the round's (bounded staleness: exact rounds make
-# every agent sleep and wake once per generation; docs/decisions.md, "Real-time rounds").
-DEFAULT_MAX_LAG = 3
+from world.runtime.options import (
+    DEFAULT_MARGIN_S,
+    DEFAULT_MAX_LAG,
+    DEFAULT_ROUND_BUDGET_S,
+    RunOptions,
+)
 
 
 @dataclass(frozen=True)
@@ -54,3 +50,19 @@ def resolved(options: AgentOptions, scenario: Scenario) -> AgentOptions:
     if options.max_lag is None and options.mode == "realtime":
         options = dataclasses.replace(options, max_lag=DEFAULT_MAX_LAG)
     return options
+
+
+def agent_options(
+    run: RunOptions, scenario: Scenario, *, world_grace_s: float, rejoin: bool
+) -> AgentOptions:
+    """An agent's options from the run's, with its mode's defaults filled in."""
+    options = AgentOptions(
+        mode=run.mode,
+        margin_s=run.margin_s,
+        round_budget_s=run.round_budget_s,
+        max_lag=run.max_lag,
+        world_grace_s=world_grace_s,
+        rejoin=rejoin,
+        refine=run.refine,
+    )
+    return resolved(options, scenario)

@@ -27,6 +27,7 @@ from world.model.record import RunRecord, record_of
 from world.model.scenario import Scenario
 from world.model.steps import ClosedLoop
 from world.runtime.host_cpu import CpuTimes, cpu_shares, read_cpu_times
+from world.runtime.options import RunOptions
 from world.runtime.session import (
     EXIT_FAILED,
     EXIT_OK,
@@ -42,7 +43,6 @@ from world.runtime.session import (
     open_session,
 )
 from world.runtime.wire import (
-    MAX_LEAD_IN_S,
     DropCounter,
     KeySpace,
     Limits,
@@ -59,7 +59,6 @@ log = logging.getLogger("world")
 
 # How long the world waits for the agents to leave after the last step.
 LEAVE_TIMEOUT_S = 5.0
-MODES = ("lockstep", "realtime")
 
 
 class World:
@@ -71,15 +70,12 @@ class World:
         keys: KeySpace,
         stop: StopFlag,
         *,
-        mode: str = "lockstep",
+        options: RunOptions | None = None,
         wait_viz_s: float = 0.0,
-        lead_in_s: float | None = None,
     ) -> None:
-        if mode not in MODES:
-            raise ValueError(f"mode: must be one of {', '.join(MODES)}, got {mode!r}")
-        if lead_in_s is not None and not 0 <= lead_in_s <= MAX_LEAD_IN_S:  # the agents' bound
-            raise ValueError(f"lead_in_s: must be in [0, {MAX_LEAD_IN_S:g}], got {lead_in_s}")
-        self.mode = mode
+        self.options = options or RunOptions()
+        self.mode = self.options.mode
+        lead_in_s = self.options.lead_in_s
         self.wait_viz_s = wait_viz_s
         # realtime: step 0's states go out this long before its tick (None: one period)
         self.lead_in_s = scenario.run.dt_s if lead_in_s is None else lead_in_s
@@ -129,10 +125,13 @@ class World:
             session.declare_subscriber(keys.report(j), self.inbox.on_timed_sample(j))
             for j in robots
         ]
-        reply = encode_scenario(self.scenario, keys.run_id)
-        queryable = session.declare_queryable(
-            keys.scenario(), lambda query: query.reply(keys.scenario(), reply)
-        )
+        served = self.options.to_wire()
+
+        def serve(query: zenoh.Query) -> None:  # an agent joining once steps began is a restart
+            reply = encode_scenario(self.scenario, keys.run_id, served, running=self.running)
+            query.reply(keys.scenario(), reply)
+
+        queryable = session.declare_queryable(keys.scenario(), serve)
         presence = session.liveliness().declare_subscriber(
             keys.presence(), self.inbox.on_presence, history=True
         )
@@ -316,16 +315,15 @@ def run_world(
     *,
     startup_timeout_s: float,
     stop: StopFlag,
-    mode: str = "lockstep",
+    options: RunOptions | None = None,
     wait_viz_s: float = 0.0,
-    lead_in_s: float | None = None,
 ) -> int:
     """Run the world until the scenario ends or a signal; write the record; the exit code.
 
-    wait_viz_s: once the robots are ready, wait up to this long for the Rerun logger's token;
-    lead_in_s: realtime, how long before step 0's tick its states go out (None: one period).
+    options: the run's options, served to the agents with the scenario; wait_viz_s: once the
+    robots are ready, wait up to this long for the Rerun logger's token.
     """
-    world = World(scenario, keys, stop, mode=mode, wait_viz_s=wait_viz_s, lead_in_s=lead_in_s)
+    world = World(scenario, keys, stop, options=options, wait_viz_s=wait_viz_s)
     try:
         session = open_session(config)
     except zenoh.ZError as exc:

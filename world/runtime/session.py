@@ -18,7 +18,7 @@ from typing import Any
 
 import zenoh
 
-from world.runtime.wire import DEFAULT_PREFIX, MAX_LEAD_IN_S, KeySpace, WireError
+from world.runtime.wire import DEFAULT_PREFIX, KeySpace, WireError
 
 EXIT_OK = 0
 EXIT_FAILED = 1
@@ -118,39 +118,10 @@ def add_session_arguments(
     )
 
 
-def check_agent_timing(
-    margin_s: float | None, round_budget_s: float | None, max_lag: int | None, mode: str
-) -> None:
-    """An agent's --margin, --round-budget and --max-lag (None: not given) in `mode`."""
-    if margin_s is not None and not 0 <= margin_s < 10:
-        raise WireError(f"--margin: must be in [0, 10) seconds, got {margin_s}")
-    if round_budget_s is not None and not 0 <= round_budget_s <= 60:
-        raise WireError(f"--round-budget: must be in [0, 60] seconds, got {round_budget_s}")
-    if max_lag is not None:
-        if mode != "realtime":
-            raise WireError(
-                "--max-lag: only with --mode realtime (lockstep rounds wait for the same "
-                "generation's bests, so that runs are reproducible)"
-            )
-        if not 0 <= max_lag <= 1000:
-            raise WireError(f"--max-lag: must be in [0, 1000] generations, got {max_lag}")
-
-
 def check_lease(lease_s: float) -> float:
     if not 0.1 <= lease_s <= 600:
         raise WireError(f"--lease: must be in [0.1, 600] seconds, got {lease_s}")
     return lease_s
-
-
-def check_lead_in(lead_in_s: float | None, mode: str) -> float | None:
-    """--lead-in in `mode` (None: the world's default, one control period)."""
-    if lead_in_s is None:
-        return None
-    if mode != "realtime":
-        raise WireError("--lead-in: only with --mode realtime (lockstep has no ticks)")
-    if not 0 <= lead_in_s <= MAX_LEAD_IN_S:
-        raise WireError(f"--lead-in: must be in [0, {MAX_LEAD_IN_S:g}] seconds, got {lead_in_s}")
-    return lead_in_s
 
 
 def config_from_args(
