@@ -5,14 +5,15 @@ from __future__ import annotations
 import argparse
 import sys
 
-from world.runtime.session import (
-    DEFAULT_ENDPOINT,
+from world.runtime.cli import (
     EXIT_BAD_INPUT,
-    StopFlag,
     add_session_arguments,
+    add_startup_timeout_argument,
+    check_startup_timeout,
     config_from_args,
     setup_logging,
 )
+from world.runtime.session import DEFAULT_ENDPOINT, StopFlag
 from world.runtime.wire import KeySpace, WireError
 
 
@@ -25,9 +26,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--run-id", required=True, help="the run's id (its key space)")
     parser.add_argument("--robot", type=int, required=True, help="this robot's index (0-based)")
-    parser.add_argument(
-        "--startup-timeout", type=float, default=60.0, help="seconds to wait for the run"
-    )
+    add_startup_timeout_argument(parser)
     add_session_arguments(parser, listen_default=None, peer_default=DEFAULT_ENDPOINT)
     return parser
 
@@ -38,8 +37,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.robot < 0:
             raise WireError(f"--robot: must be >= 0, got {args.robot}")
-        if not args.startup_timeout > 0:
-            raise WireError(f"--startup-timeout: must be > 0, got {args.startup_timeout}")
+        check_startup_timeout(args.startup_timeout)
         keys = KeySpace(args.run_id, args.prefix)
         config = config_from_args(
             args,

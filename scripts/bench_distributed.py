@@ -23,7 +23,7 @@ import zenoh
 
 from agents.inprocess import run_inprocess
 from scripts.cli import check_duration
-from scripts.launch import free_port
+from scripts.distributed import free_port
 from world.model.record import RunRecord
 from world.model.scenario import Scenario, default_scenario, with_overrides
 from world.runtime.host_cpu import describe_shares, step_shares_percent

@@ -34,10 +34,11 @@ from typing import Any
 
 import numpy as np
 
-from scripts.cli import check_duration, fail, find_child
+from scripts.cli import check_duration, find_child
 from world.model.record import RunRecord
+from world.runtime.cli import check_lease, fail
 from world.runtime.host_cpu import step_shares_percent
-from world.runtime.session import check_endpoint, check_lease
+from world.runtime.session import check_endpoint
 from world.runtime.spawn import child_environment
 from world.runtime.wire import WireError
 

@@ -31,14 +31,15 @@ import numpy as np
 import rerun_cli
 
 from agents.inprocess import run_inprocess
-from scripts.cli import check_duration, fail
-from scripts.launch import free_port
+from scripts.cli import check_duration
+from scripts.distributed import free_port
 from viz.live import LoggerProcess
 from viz.options import VizOptions
 from viz.sinks import wait_listening
 from world.model.record import MACHINE_FIELDS, RunRecord
 from world.model.scenario import default_scenario, with_overrides
 from world.model.steps import StepTelemetry
+from world.runtime.cli import fail
 
 RERUN = Path(rerun_cli.__file__).with_name("rerun")
 VIEWER_START_S = 30.0

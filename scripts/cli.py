@@ -6,7 +6,7 @@ import argparse
 import sys
 import time
 from pathlib import Path
-from typing import NoReturn, TextIO
+from typing import TextIO
 
 from world.model.scenario import (
     Scenario,
@@ -15,14 +15,7 @@ from world.model.scenario import (
     load_scenario,
     with_overrides,
 )
-
-EXIT_BAD_INPUT = 2
-
-
-def fail(message: str) -> NoReturn:
-    """Print one line naming the problem and exit with code 2 (never a traceback)."""
-    print(f"error: {message}", file=sys.stderr)
-    raise SystemExit(EXIT_BAD_INPUT)
+from world.runtime.cli import fail
 
 
 def find_child(parent: int, marker: str) -> int | None:

@@ -23,7 +23,6 @@ from scripts.cli import (
     ProgressBar,
     add_scenario_arguments,
     check_writable_folder,
-    fail,
     scenario_from_args,
 )
 from world.model.convergence import (
@@ -35,6 +34,7 @@ from world.model.convergence import (
 )
 from world.model.record import RunRecord
 from world.model.scenario import Scenario, ScenarioError, scenario_from_dict, scenario_from_json
+from world.runtime.cli import fail
 
 
 @dataclass(frozen=True)

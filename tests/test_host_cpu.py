@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from agents.inprocess import run_inprocess
-from scripts.launch import host_cpu_lines
+from scripts.summary import host_cpu_lines
 from world.model.record import RunRecord
 from world.model.scenario import default_scenario, with_overrides
 from world.runtime.host_cpu import (

@@ -3,9 +3,7 @@
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
-from typing import NoReturn
 
 from world.model.scenario import (
     Scenario,
@@ -15,17 +13,17 @@ from world.model.scenario import (
     scenario_from_json,
     with_overrides,
 )
-from world.runtime.options import add_run_option_arguments, run_options_from_args
-from world.runtime.process import run_world
-from world.runtime.session import (
-    DEFAULT_ENDPOINT,
-    EXIT_BAD_INPUT,
-    StopFlag,
+from world.runtime.cli import (
     add_session_arguments,
-    check_endpoint,
+    add_startup_timeout_argument,
+    check_startup_timeout,
     config_from_args,
+    fail,
     setup_logging,
 )
+from world.runtime.options import add_run_option_arguments, run_options_from_args
+from world.runtime.process import run_world
+from world.runtime.session import DEFAULT_ENDPOINT, StopFlag, check_endpoint
 from world.runtime.wire import KeySpace, WireError
 
 
@@ -52,9 +50,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="ENDPOINT",
         help="open the session as a Zenoh router listening here (agents then --connect to it)",
     )
-    parser.add_argument(
-        "--startup-timeout", type=float, default=60.0, help="seconds to wait for the agents"
-    )
+    add_startup_timeout_argument(parser, what="the agents")
     add_run_option_arguments(parser)
     parser.add_argument(
         "--wait-viz",
@@ -65,11 +61,6 @@ def build_parser() -> argparse.ArgumentParser:
     )
     add_session_arguments(parser, listen_default=DEFAULT_ENDPOINT, peer_default=None)
     return parser
-
-
-def fail(message: str) -> NoReturn:
-    print(f"error: {message}", file=sys.stderr)
-    raise SystemExit(EXIT_BAD_INPUT)
 
 
 def read_scenario(args: argparse.Namespace) -> Scenario:
@@ -97,11 +88,10 @@ def main(argv: list[str] | None = None) -> int:
     scenario = read_scenario(args)
     if not args.out.parent.exists():
         fail(f"--out: folder {str(args.out.parent)!r} does not exist")
-    if not args.startup_timeout > 0:
-        fail(f"--startup-timeout: must be > 0, got {args.startup_timeout}")
     if not 0 <= args.wait_viz <= 600:
         fail(f"--wait-viz: must be in [0, 600] seconds, got {args.wait_viz}")
     try:
+        check_startup_timeout(args.startup_timeout)
         options = run_options_from_args(args)
         keys = KeySpace(args.run_id, args.prefix)
         if args.router is not None:

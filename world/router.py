@@ -12,15 +12,8 @@ import time
 
 import zenoh
 
-from world.runtime.session import (
-    DEFAULT_ENDPOINT,
-    EXIT_BAD_INPUT,
-    EXIT_FAILED,
-    EXIT_OK,
-    StopFlag,
-    open_session,
-    session_config,
-)
+from world.runtime.cli import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_OK
+from world.runtime.session import DEFAULT_ENDPOINT, StopFlag, open_session, session_config
 from world.runtime.wire import WireError
 
 

@@ -31,12 +31,9 @@ from agents.runtime.options import agent_options
 from world.model.plant import aged_plan
 from world.model.scenario import Scenario
 from world.model.steps import StepReport, StepResult, report_from_result
+from world.runtime.cli import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_OK, EXIT_STOPPED
 from world.runtime.options import RunOptions
 from world.runtime.session import (
-    EXIT_BAD_INPUT,
-    EXIT_FAILED,
-    EXIT_OK,
-    EXIT_STOPPED,
     Inbox,
     Presence,
     RunFailedError,

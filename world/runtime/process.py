@@ -26,12 +26,10 @@ import zenoh
 from world.model.record import RunRecord, record_of
 from world.model.scenario import Scenario
 from world.model.steps import ClosedLoop
+from world.runtime.cli import EXIT_FAILED, EXIT_OK, EXIT_STOPPED
 from world.runtime.host_cpu import CpuTimes, cpu_shares, read_cpu_times
 from world.runtime.options import RunOptions
 from world.runtime.session import (
-    EXIT_FAILED,
-    EXIT_OK,
-    EXIT_STOPPED,
     Event,
     Inbox,
     Presence,

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import gc
 import json
@@ -11,26 +10,16 @@ import os
 import queue
 import re
 import signal
-import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 import zenoh
 
-from world.runtime.wire import DEFAULT_PREFIX, KeySpace, WireError
-
-EXIT_OK = 0
-EXIT_FAILED = 1
-EXIT_BAD_INPUT = 2
-EXIT_STOPPED = 130
+from world.runtime.wire import KeySpace, WireError
 
 MODES = ("peer", "client", "router")
 LOOPBACK_ANY_PORT = "tcp/127.0.0.1:0"
-# A silent session (SIGSTOPped, cut off) loses its links and liveliness tokens after this.
-# Zenoh's default is 10 s; 1 s detects a frozen robot within about 1 s here (measured in
-# tests/test_realtime.py) without false alarms on a loaded 2-core machine.
-DEFAULT_LEASE_S = 1.0
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
 _ENDPOINT = re.compile(r"(tcp|udp|tls|quic|ws)/(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9_.-]+):(\d{1,5})")
@@ -86,78 +75,6 @@ def session_config(
     if lease_s is not None:
         config.insert_json5("transport/link/tx/lease", json.dumps(round(lease_s * 1000)))
     return config
-
-
-def add_session_arguments(
-    parser: argparse.ArgumentParser, *, listen_default: str | None, peer_default: str | None
-) -> None:
-    """The same network options for the world, the agents and the launcher."""
-    group = parser.add_argument_group("network (Zenoh; multicast scouting is always off)")
-    group.add_argument(
-        "--listen",
-        metavar="ENDPOINT",
-        help=f"peer mode: listen here (default: {listen_default or LOOPBACK_ANY_PORT})",
-    )
-    group.add_argument(
-        "--peer",
-        metavar="ENDPOINT",
-        action="append",
-        help="peer mode: connect to this peer"
-        + (f" (default: {peer_default})" if peer_default else ""),
-    )
-    group.add_argument(
-        "--connect", metavar="ENDPOINT", help="client mode: join the Zenoh router at ENDPOINT"
-    )
-    group.add_argument("--prefix", default=DEFAULT_PREFIX, help="key prefix (default: %(default)s)")
-    group.add_argument(
-        "--lease",
-        type=float,
-        default=DEFAULT_LEASE_S,
-        metavar="SECONDS",
-        help="Zenoh lease: a silent process counts as gone after this (default: %(default)s)",
-    )
-
-
-def check_lease(lease_s: float) -> float:
-    if not 0.1 <= lease_s <= 600:
-        raise WireError(f"--lease: must be in [0.1, 600] seconds, got {lease_s}")
-    return lease_s
-
-
-def config_from_args(
-    args: argparse.Namespace,
-    *,
-    listen_default: str | None,
-    peer_default: str | None,
-    router: str | None = None,
-    connect_timeout_s: float = 60.0,
-) -> zenoh.Config:
-    """The session config the options describe (router: listen there in router mode)."""
-    lease_s = check_lease(getattr(args, "lease", DEFAULT_LEASE_S))
-    if router is not None:
-        if args.connect or args.peer:
-            raise WireError("--router: cannot be combined with --connect or --peer")
-        return session_config(mode="router", listen=[router], lease_s=lease_s)
-    if args.connect is not None:
-        if args.listen or args.peer:
-            raise WireError("--connect: a client cannot also --listen or --peer")
-        return session_config(
-            mode="client",
-            connect=[args.connect],
-            connect_timeout_s=connect_timeout_s,
-            lease_s=lease_s,
-        )
-    listen = [args.listen or listen_default or LOOPBACK_ANY_PORT]
-    peers = args.peer if args.peer else ([peer_default] if peer_default else [])
-    return session_config(mode="peer", listen=listen, connect=peers, lease_s=lease_s)
-
-
-def setup_logging(name: str) -> logging.Logger:
-    """Warnings and errors on stderr, one line each, prefixed with the process's name."""
-    logging.basicConfig(
-        stream=sys.stderr, level=logging.WARNING, format=f"{name}: %(levelname)s: %(message)s"
-    )
-    return logging.getLogger(name)
 
 
 # ---------------------------------------------------------------------------------------------

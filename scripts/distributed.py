@@ -1,0 +1,443 @@
+"""A distributed run from the launcher's side: start the world, the agents and the logger,
+watch them, and end them.
+
+`run_distributed` spawns `python -m world` and M `python -m agents` (each told only the run's
+endpoint, id and its index), waits for their liveliness tokens, shows progress from the world's
+telemetry, and prints the summary from the record the world wrote. SIGINT or SIGTERM stops
+every process within 5 s (the world writes the record of the steps done); a process that dies
+is named with its exit status and the launcher exits non-zero.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import queue
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import zenoh
+
+from scripts.cli import ProgressBar
+from scripts.summary import files_lines, summary
+from viz.options import VizOptions, logger_argv
+from world.model.record import RunRecord
+from world.model.scenario import Scenario
+from world.runtime.cli import DEFAULT_LEASE_S, EXIT_FAILED, EXIT_OK, EXIT_STOPPED
+from world.runtime.session import Presence, StopFlag, check_endpoint, session_config
+from world.runtime.spawn import child_environment
+from world.runtime.wire import KeySpace, Limits, WireError, decode_telemetry
+
+# SIGINT/SIGTERM to the launcher: every process gone within this, SIGKILL after it.
+STOP_GRACE_S = 4.5
+MAX_RESTARTS = 10
+# Startup: imports, loading the compiled kernels and a warm-up step cost each agent about
+# 1.3 CPU-s, so 50 agents need about 35 s on two idle cores and longer on busy ones.
+STARTUP_TIMEOUT_S = 60.0
+# Peers link to every other peer (gossip): past this many agents, a run with no network
+# option meets at a router instead (measured: 30 peers start and stop cleanly; of 40 and 50,
+# some agents were not ready after 150 s, or did not stop within the grace).
+PEER_MESH_MAX_ROBOTS = 24
+STARTUP_PER_ROBOT_S = 3.0
+# Before step 0 the world waits at most this long for the Rerun logger to subscribe.
+VIZ_WAIT_S = 15.0
+# After the run the logger gets this long to flush its sinks (it exits on its own).
+VIZ_FLUSH_S = 20.0
+
+
+@dataclass(frozen=True)
+class Network:
+    """How the run's processes meet: their network options and the launcher's own session."""
+
+    world: tuple[str, ...]
+    agent: tuple[str, ...]
+    mode: str
+    endpoint: str
+    lease_s: float = DEFAULT_LEASE_S
+
+    @classmethod
+    def from_args(
+        cls, args: argparse.Namespace, *, robots: int, lease_s: float = DEFAULT_LEASE_S
+    ) -> Network:
+        """From --router, --connect or --listen; with none of them, a peer mesh on loopback, or
+        past PEER_MESH_MAX_ROBOTS robots a router the world opens on loopback."""
+        router = args.router
+        no_network = args.router is None and args.connect is None and args.listen is None
+        if no_network and robots > PEER_MESH_MAX_ROBOTS:
+            router = f"tcp/127.0.0.1:{free_port()}"
+            print(
+                f"note: {robots} robots: every process joins a router at {router} (a peer "
+                f"mesh of more than {PEER_MESH_MAX_ROBOTS} agents is slow to form and to close)",
+                file=sys.stderr,
+            )
+        if router is not None:
+            ep = check_endpoint(router)
+            return cls(("--router", ep), ("--connect", ep), "client", ep, lease_s)
+        if args.connect is not None:
+            ep = check_endpoint(args.connect)
+            return cls(("--connect", ep), ("--connect", ep), "client", ep, lease_s)
+        ep = check_endpoint(args.listen or f"tcp/127.0.0.1:{free_port()}")
+        return cls(("--listen", ep), ("--peer", ep), "peer", ep, lease_s)
+
+    def launcher_config(self, connect_timeout_s: float) -> zenoh.Config:
+        if self.mode == "client":
+            return session_config(
+                mode="client",
+                connect=[self.endpoint],
+                connect_timeout_s=connect_timeout_s,
+                lease_s=self.lease_s,
+            )
+        return session_config(mode="peer", connect=[self.endpoint], lease_s=self.lease_s)
+
+
+def compile_kernels(scenario: Scenario) -> None:
+    """Compile the optimiser's numba kernels once, into their on-disk cache, before M agents
+    would each compile them at once (on a fresh checkout that is tens of CPU seconds each)."""
+    from agents.runtime.agent import warm_up
+
+    start = time.perf_counter()
+    warm_up(scenario, 0)
+    if time.perf_counter() - start > 2.0:
+        print(
+            f"compiled the kernels in {time.perf_counter() - start:.1f} s (once)", file=sys.stderr
+        )
+
+
+def free_port() -> int:
+    """A loopback TCP port free right now (the world binds it a moment later)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+class Children:
+    """The run's processes by name, started fresh (never forked from a Zenoh session)."""
+
+    def __init__(self) -> None:
+        self.procs: dict[str, subprocess.Popen[bytes]] = {}
+        self.commands: dict[str, tuple[str, list[str]]] = {}
+        self.env = child_environment()
+
+    def start(self, name: str, module: str, options: list[str]) -> None:
+        self.commands[name] = (module, options)
+        self.procs[name] = subprocess.Popen(
+            [sys.executable, "-m", module, *options], env=self.env, stdin=subprocess.DEVNULL
+        )
+
+    def exited(self) -> dict[str, int]:
+        return {n: p.returncode for n, p in self.procs.items() if p.poll() is not None}
+
+    def describe(self, name: str) -> str:
+        proc = self.procs[name]
+        code = proc.returncode
+        if code is not None and code < 0:
+            return f"{name} (pid {proc.pid}) was killed by {signal.Signals(-code).name}"
+        return f"{name} (pid {proc.pid}) exited with status {code}"
+
+    def stop(self, grace_s: float) -> None:
+        """SIGTERM to every live process, SIGKILL to any still there after grace_s."""
+        for proc in self.procs.values():
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+                proc.send_signal(signal.SIGCONT)  # a frozen process handles it too
+        deadline = time.perf_counter() + grace_s
+        for proc in self.procs.values():
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                proc.wait(timeout=max(0.0, deadline - time.perf_counter()))
+        for name, proc in self.procs.items():
+            if proc.poll() is None:
+                print(f"error: {name} (pid {proc.pid}) did not stop; killed", file=sys.stderr)
+                proc.kill()
+                proc.wait()
+
+
+@contextlib.contextmanager
+def launcher_session(
+    network: Network, children: Children, stop: StopFlag, deadline: float
+) -> Iterator[zenoh.Session | None]:
+    """The launcher's own session; None if a child died or a signal came first."""
+    session = None
+    while session is None:
+        try:
+            # Short tries, so that a dead child or a signal is noticed while a router comes up.
+            session = zenoh.open(network.launcher_config(connect_timeout_s=0.5))
+        except zenoh.ZError:
+            if stop or children.exited() or time.perf_counter() > deadline:
+                break
+    try:
+        yield session
+    finally:
+        if session is not None:
+            session.close()
+
+
+def run_distributed(
+    scenario: Scenario,
+    keys: KeySpace,
+    network: Network,
+    out: Path,
+    startup_timeout_s: float,
+    *,
+    world_options: list[str] | None = None,
+    agent_options: list[str] | None = None,
+    restart: bool = False,
+    viz: VizOptions | None = None,
+    mode: str = "lockstep",
+) -> int:
+    """Start the run's processes, watch them to the end, stop them; the exit code."""
+    compile_kernels(scenario)
+    stop = StopFlag().install()
+    children = Children()
+    logger: subprocess.Popen[bytes] | None = None
+    with tempfile.TemporaryDirectory(prefix="ccmpc-") as tmp:
+        scenario_file = Path(tmp) / "scenario.json"
+        scenario_file.write_text(scenario.to_json())
+        common = ["--run-id", keys.run_id, "--prefix", keys.prefix]
+        timeout = ["--startup-timeout", f"{startup_timeout_s:g}"]
+        recording = viz is not None and viz.enabled
+        children.start(
+            "world",
+            "world",
+            [
+                *common,
+                *timeout,
+                "--scenario",
+                str(scenario_file),
+                "--out",
+                str(out),
+                *network.world,
+                *(world_options or []),
+                *(["--wait-viz", f"{VIZ_WAIT_S:g}"] if recording else []),
+            ],
+        )
+        if recording:
+            # Not one of the run's must-succeed children: a logger that fails costs the
+            # recording, never the run.
+            logger = subprocess.Popen(
+                logger_argv(
+                    viz,
+                    run_id=keys.run_id,
+                    prefix=keys.prefix,
+                    network=network.agent,
+                    scenario_file=scenario_file,
+                ),
+                env=children.env,
+                stdin=subprocess.DEVNULL,
+                start_new_session=True,
+            )
+        for j in range(scenario.robot_count):
+            children.start(
+                f"agent {j}",
+                "agents",
+                [*common, *timeout, "--robot", str(j), *network.agent, *(agent_options or [])],
+            )
+        supervisor = Supervisor(
+            scenario, keys, children, stop, startup_timeout_s=startup_timeout_s, restart=restart
+        )
+        try:
+            return supervisor.watch(network, out, mode)
+        finally:
+            children.stop(STOP_GRACE_S)
+            if logger is not None:
+                _finish_logger(logger, viz, stop)
+
+
+def _finish_logger(logger: subprocess.Popen[bytes], viz: VizOptions | None, stop: StopFlag) -> None:
+    """Let the logger flush (it leaves after the last step or when the world's token goes).
+
+    A logger serving the web viewer serves on until Ctrl-C or SIGTERM.
+    """
+    if viz is not None and viz.serve_web and not stop:
+        print("serving the web viewer until Ctrl-C", file=sys.stderr)
+        while logger.poll() is None and not stop:
+            time.sleep(0.2)
+    stopped = bool(stop)
+    if stopped:
+        logger.send_signal(signal.SIGTERM)  # it closes every sink: the .rrd stays valid
+    try:
+        code = logger.wait(timeout=STOP_GRACE_S if stopped else VIZ_FLUSH_S)
+    except subprocess.TimeoutExpired:
+        logger.send_signal(signal.SIGTERM)
+        try:
+            code = logger.wait(timeout=STOP_GRACE_S)
+        except subprocess.TimeoutExpired:
+            logger.kill()
+            code = logger.wait()
+    if code not in (EXIT_OK, EXIT_STOPPED):
+        print(f"warning: the Rerun logger exited with status {code}", file=sys.stderr)
+    elif viz is not None and viz.save is not None:
+        print("\n".join(files_lines(Path(), viz.save)[1:]))
+
+
+class Supervisor:
+    """Watches a started run: readiness, progress, agents that die (restarted or lost), the
+    world's end; `watch` returns the exit code."""
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        keys: KeySpace,
+        children: Children,
+        stop: StopFlag,
+        *,
+        startup_timeout_s: float,
+        restart: bool,
+    ) -> None:
+        self.scenario, self.keys, self.children, self.stop = scenario, keys, children, stop
+        self.startup_timeout_s, self.restart = startup_timeout_s, restart
+        self.start = time.perf_counter()
+        self.deadline = self.start + startup_timeout_s
+        self.lost: dict[str, str] = {}  # agents that died during the run, and how
+        self.restarts = 0
+        self.ready_at: float | None = None
+        self.events: queue.SimpleQueue[tuple[str, object, object]] = queue.SimpleQueue()
+        self.presence = Presence(keys)
+        self.robots = set(range(scenario.robot_count))
+        self.limits = Limits.of(scenario)
+        self.progress = ProgressBar(scenario.step_count, "steps")
+
+    def watch(self, network: Network, out: Path, mode: str) -> int:
+        with launcher_session(network, self.children, self.stop, self.deadline) as session:
+            entities = self._subscribe(session) if session is not None else []
+            try:
+                code = self._until_the_world_ends()
+            finally:
+                for entity in entities:
+                    entity.undeclare()
+        end = time.perf_counter()
+        self.progress.close()
+        if code is not None:
+            return _stopped(self.children, out, self.stop) if code == EXIT_STOPPED else code
+        return self._after_the_end(end, out, mode)
+
+    def _subscribe(self, session: zenoh.Session) -> list:
+        events, keys = self.events, self.keys
+        return [
+            session.liveliness().declare_subscriber(
+                keys.presence(),
+                lambda s: events.put(("presence", str(s.key_expr), s.kind == zenoh.SampleKind.PUT)),
+                history=True,
+            ),
+            session.declare_subscriber(
+                keys.telemetry(), lambda s: events.put(("telemetry", s.payload, None))
+            ),
+        ]
+
+    def _until_the_world_ends(self) -> int | None:
+        """None once the world has exited 0; else the exit code to end the launch with."""
+        while True:
+            if self.stop:
+                return EXIT_STOPPED
+            exited = self.children.exited()
+            if exited.get("world") == EXIT_OK:
+                return None
+            failed = [n for n, code in exited.items() if code != EXIT_OK or n == "world"]
+            if self.ready_at is not None and "world" not in failed:
+                self._agents_died(failed)  # the run goes on without them, or with new ones
+                failed = []
+            if failed:
+                self.progress.close()
+                return _failed(self.children, failed)
+            if self.ready_at is None and time.perf_counter() > self.deadline:
+                self.progress.close()
+                print(
+                    f"error: not ready after {self.startup_timeout_s:g} s (world token "
+                    f"{'seen' if self.presence.world else 'missing'}, robots not ready: "
+                    f"{sorted(self.robots - self.presence.ready)})",
+                    file=sys.stderr,
+                )
+                return EXIT_FAILED
+            self._next_event()
+
+    def _agents_died(self, names: list[str]) -> None:
+        children = self.children
+        for name in names:
+            print(f"\nwarning: {children.describe(name)}", file=sys.stderr)
+            if self.restart and self.restarts < MAX_RESTARTS:
+                children.start(name, *children.commands[name])
+                self.restarts += 1
+                print(f"restarted {name} (pid {children.procs[name].pid})", file=sys.stderr)
+            else:
+                self.lost[name] = children.describe(name)
+                del children.procs[name]
+
+    def _next_event(self) -> None:
+        try:
+            kind, a, b = self.events.get(timeout=0.05)
+        except queue.Empty:
+            return
+        if kind == "presence":
+            self.presence.update(str(a), bool(b))
+            if self.ready_at is None and self.presence.world and self.robots <= self.presence.ready:
+                self.ready_at = time.perf_counter()
+        else:
+            with contextlib.suppress(WireError):
+                self.progress.update(decode_telemetry(a, limits=self.limits).k + 1)  # type: ignore[arg-type]
+
+    def _after_the_end(self, end: float, out: Path, mode: str) -> int:
+        children = self.children
+        # The agents leave on the world's last states, before the world exits.
+        for proc in children.procs.values():
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                proc.wait(timeout=max(0.0, end + STOP_GRACE_S - time.perf_counter()))
+        exited = children.exited()
+        failed = [n for n in children.procs if n in exited and exited[n] != EXIT_OK]
+        if failed:
+            return _failed(children, failed)
+        lingering = [n for n in children.procs if n not in exited]
+        if lingering:
+            # The world applied every step and wrote the record: an agent that missed the end
+            # (e.g. still catching up after a restart on a loaded machine) is stopped, not failed.
+            children.stop(STOP_GRACE_S)
+            for name in lingering:
+                print(f"warning: {name} had not left after the last step; stopped", file=sys.stderr)
+        record = RunRecord.load(out)
+        ready_at = self.ready_at if self.ready_at is not None else self.start
+        print(
+            summary(
+                self.scenario,
+                record,
+                end - ready_at,
+                mode=mode,
+                startup_s=ready_at - self.start,
+                restarts=self.restarts,
+            )
+        )
+        for description in self.lost.values():  # the run completed without these controllers
+            print(
+                f"error: {description}; its robot followed its last plan, then stopped",
+                file=sys.stderr,
+            )
+        print(f"run id        {self.keys.run_id}")
+        print("\n".join(files_lines(out)))
+        return EXIT_FAILED if self.lost else EXIT_OK
+
+
+def _failed(children: Children, failed: list[str]) -> int:
+    # A process killed by a signal is the likeliest cause; the others followed it.
+    failed.sort(key=lambda n: (children.procs[n].returncode or 0) >= 0)
+    for name in failed:
+        if children.procs[name].poll() is None:
+            print(f"error: {name} (pid {children.procs[name].pid}) did not exit", file=sys.stderr)
+        else:
+            print(f"error: {children.describe(name)}", file=sys.stderr)
+    return EXIT_FAILED
+
+
+def _stopped(children: Children, out: Path, stop: StopFlag) -> int:
+    children.stop(STOP_GRACE_S)
+    name = signal.Signals(stop.signal or signal.SIGINT).name
+    world = children.procs["world"].returncode
+    if world in (EXIT_OK, EXIT_STOPPED, EXIT_FAILED):  # the world wrote its record
+        steps = len(RunRecord.load(out).inputs)
+        print(f"stopped by {name}: record of {steps} steps in {out}", file=sys.stderr)
+    else:
+        print(f"stopped by {name}: {children.describe('world')}, no record", file=sys.stderr)
+    return EXIT_STOPPED

@@ -1,0 +1,131 @@
+"""Command-line plumbing every process shares: exit codes, one-line errors, common flags.
+
+Each flag that several entry points take (network, lease, start-up timeout) is declared here
+once, with its default and its check; a bad value is one line naming it and exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import sys
+from typing import NoReturn
+
+import zenoh
+
+from world.runtime.session import LOOPBACK_ANY_PORT, session_config
+from world.runtime.wire import DEFAULT_PREFIX, WireError
+
+EXIT_OK = 0
+EXIT_FAILED = 1
+EXIT_BAD_INPUT = 2
+EXIT_STOPPED = 130
+
+# A silent session (SIGSTOPped, cut off) loses its links and liveliness tokens after this
+# (Zenoh's default is 10 s; docs/decisions.md, "A lease of 1 s").
+DEFAULT_LEASE_S = 1.0
+DEFAULT_STARTUP_TIMEOUT_S = 60.0
+MAX_STARTUP_TIMEOUT_S = 3600.0
+
+
+def fail(message: str) -> NoReturn:
+    """Print one line naming the problem and exit with code 2 (never a traceback)."""
+    print(f"error: {message}", file=sys.stderr)
+    raise SystemExit(EXIT_BAD_INPUT)
+
+
+def setup_logging(name: str) -> logging.Logger:
+    """Warnings and errors on stderr, one line each, prefixed with the process's name."""
+    logging.basicConfig(
+        stream=sys.stderr, level=logging.WARNING, format=f"{name}: %(levelname)s: %(message)s"
+    )
+    return logging.getLogger(name)
+
+
+def add_startup_timeout_argument(
+    parser: argparse.ArgumentParser | argparse._ArgumentGroup,
+    *,
+    default: float | None = DEFAULT_STARTUP_TIMEOUT_S,
+    what: str = "the run",
+    default_text: str | None = None,
+) -> None:
+    parser.add_argument(
+        "--startup-timeout",
+        type=float,
+        default=default,
+        metavar="SECONDS",
+        help=f"seconds to wait for {what} (default: {default_text or f'{default:g}'})",
+    )
+
+
+def check_startup_timeout(timeout_s: float) -> float:
+    if not (math.isfinite(timeout_s) and 0 < timeout_s <= MAX_STARTUP_TIMEOUT_S):
+        raise WireError(
+            f"--startup-timeout: must be in (0, {MAX_STARTUP_TIMEOUT_S:g}] seconds, got {timeout_s}"
+        )
+    return timeout_s
+
+
+def add_session_arguments(
+    parser: argparse.ArgumentParser, *, listen_default: str | None, peer_default: str | None
+) -> None:
+    """The same network options for the world, the agents and the launcher."""
+    group = parser.add_argument_group("network (Zenoh; multicast scouting is always off)")
+    group.add_argument(
+        "--listen",
+        metavar="ENDPOINT",
+        help=f"peer mode: listen here (default: {listen_default or LOOPBACK_ANY_PORT})",
+    )
+    group.add_argument(
+        "--peer",
+        metavar="ENDPOINT",
+        action="append",
+        help="peer mode: connect to this peer"
+        + (f" (default: {peer_default})" if peer_default else ""),
+    )
+    group.add_argument(
+        "--connect", metavar="ENDPOINT", help="client mode: join the Zenoh router at ENDPOINT"
+    )
+    group.add_argument("--prefix", default=DEFAULT_PREFIX, help="key prefix (default: %(default)s)")
+    group.add_argument(
+        "--lease",
+        type=float,
+        default=DEFAULT_LEASE_S,
+        metavar="SECONDS",
+        help="Zenoh lease: a silent process counts as gone after this (default: %(default)s)",
+    )
+
+
+def check_lease(lease_s: float) -> float:
+    if not (math.isfinite(lease_s) and 0.1 <= lease_s <= 600):
+        raise WireError(f"--lease: must be in [0.1, 600] seconds, got {lease_s}")
+    return lease_s
+
+
+def config_from_args(
+    args: argparse.Namespace,
+    *,
+    listen_default: str | None,
+    peer_default: str | None,
+    router: str | None = None,
+    connect_timeout_s: float = 60.0,
+) -> zenoh.Config:
+    """The session config the options describe (router: listen there in router mode)."""
+    lease_s = check_lease(getattr(args, "lease", DEFAULT_LEASE_S))
+    if router is not None:
+        if args.connect or args.peer:
+            raise WireError("--router: cannot be combined with --connect or --peer")
+        return session_config(mode="router", listen=[router], lease_s=lease_s)
+    if args.connect is not None:
+        if args.listen or args.peer:
+            raise WireError("--connect: a client cannot also --listen or --peer")
+        return session_config(
+            mode="client",
+            connect=[args.connect],
+            connect_timeout_s=connect_timeout_s,
+            lease_s=lease_s,
+        )
+    listen = [args.listen or listen_default or LOOPBACK_ANY_PORT]
+    peers = args.peer if args.peer else ([peer_default] if peer_default else [])
+    return session_config(mode="peer", listen=listen, connect=peers, lease_s=lease_s)
