@@ -13,8 +13,9 @@ from world.runtime.cli import (
     config_from_args,
     setup_logging,
 )
+from world.runtime.codec import WireError
+from world.runtime.keys import KeySpace
 from world.runtime.session import DEFAULT_ENDPOINT, StopFlag
-from world.runtime.wire import KeySpace, WireError
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -26,10 +26,12 @@ from scripts.cli import check_duration
 from scripts.distributed import free_port
 from world.model.record import RunRecord
 from world.model.scenario import Scenario, default_scenario, with_overrides
+from world.runtime.codec import WireError
 from world.runtime.host_cpu import describe_shares, step_shares_percent
+from world.runtime.keys import KeySpace, new_run_id
 from world.runtime.session import Presence, session_config
 from world.runtime.spawn import child_environment
-from world.runtime.wire import KeySpace, WireError, decode_telemetry, new_run_id
+from world.runtime.telemetry import decode_telemetry
 
 
 def inprocess_wall_s(scenario: Scenario) -> float:

@@ -37,10 +37,10 @@ import numpy as np
 from scripts.cli import check_duration, find_child
 from world.model.record import RunRecord
 from world.runtime.cli import check_lease, fail
+from world.runtime.codec import WireError
 from world.runtime.host_cpu import step_shares_percent
 from world.runtime.session import check_endpoint
 from world.runtime.spawn import child_environment
-from world.runtime.wire import WireError
 
 
 def run(

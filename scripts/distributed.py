@@ -31,9 +31,12 @@ from viz.options import VizOptions, logger_argv
 from world.model.record import RunRecord
 from world.model.scenario import Scenario
 from world.runtime.cli import DEFAULT_LEASE_S, EXIT_FAILED, EXIT_OK, EXIT_STOPPED
+from world.runtime.codec import WireError
+from world.runtime.keys import KeySpace
 from world.runtime.session import Presence, StopFlag, check_endpoint, session_config
 from world.runtime.spawn import child_environment
-from world.runtime.wire import KeySpace, Limits, WireError, decode_telemetry
+from world.runtime.telemetry import decode_telemetry
+from world.runtime.wire import Limits
 
 # SIGINT/SIGTERM to the launcher: every process gone within this, SIGKILL after it.
 STOP_GRACE_S = 4.5

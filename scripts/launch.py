@@ -40,13 +40,9 @@ from world.runtime.cli import (
     check_startup_timeout,
     fail,
 )
+from world.runtime.codec import WireError
+from world.runtime.keys import DEFAULT_PREFIX, KeySpace, new_run_id
 from world.runtime.options import add_run_option_arguments, run_options_from_args
-from world.runtime.wire import (
-    DEFAULT_PREFIX,
-    KeySpace,
-    WireError,
-    new_run_id,
-)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -13,35 +13,23 @@ import pytest
 
 from world.model.scenario import scenario_from_dict
 from world.model.steps import StepTelemetry
+from world.runtime.codec import SCHEMA_VERSION, DropCounter, StaleStepError, WireError, pack_array
+from world.runtime.keys import DEFAULT_PREFIX, KeySpace, check_run_id, new_run_id
 from world.runtime.options import RunOptions
+from world.runtime.served import decode_scenario, decode_served_run, encode_scenario
 from world.runtime.session import check_endpoint, session_config
+from world.runtime.telemetry import _TELEMETRY_ARRAYS, decode_telemetry, encode_telemetry
 from world.runtime.wire import (
-    _TELEMETRY_ARRAYS,
-    DEFAULT_PREFIX,
-    SCHEMA_VERSION,
-    DropCounter,
-    KeySpace,
     Limits,
-    StaleStepError,
     StepReport,
-    WireError,
     _canonical_best,
     _checked_best,
-    check_run_id,
     decode_best,
     decode_report,
-    decode_scenario,
-    decode_served_run,
     decode_state,
-    decode_telemetry,
     encode_best,
     encode_report,
-    encode_scenario,
     encode_state,
-    encode_telemetry,
-    new_run_id,
-    pack_array,
-    telemetry_key,
 )
 
 SCENARIO = scenario_from_dict(
@@ -120,7 +108,7 @@ def test_keys_of_a_run_live_under_prefix_and_run_id() -> None:
     assert keys.state(3) == f"{root}/robot/3/state"
     assert keys.best(3) == f"{root}/robot/3/best"
     assert keys.report(3) == f"{root}/robot/3/input"
-    assert keys.telemetry() == telemetry_key("run-1") == f"{root}/telemetry"
+    assert keys.telemetry() == f"{root}/telemetry"
     assert keys.scenario() == f"{root}/scenario"
     assert keys.parse_presence(keys.alive_world()) == ("alive", None)
     assert keys.parse_presence(keys.alive_robot(4)) == ("alive", 4)

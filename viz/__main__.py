@@ -13,12 +13,14 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import signal
 import sys
 from pathlib import Path
 
 from viz.options import VizOptionsError, add_viz_arguments, viz_options_from_args
-from viz.runner import Stop, fail, from_pipe, replay
-from world.runtime.wire import DEFAULT_PREFIX
+from viz.runner import fail, from_pipe, replay
+from world.runtime.keys import DEFAULT_PREFIX
+from world.runtime.session import StopFlag
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -80,7 +82,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.nice < 0:
         fail(f"--nice: must be >= 0 (a logger never outranks the run), got {args.nice}")
     os.nice(args.nice)
-    stop = Stop().install(sigint=not args.stdin)
+    stop = StopFlag().install()
+    if args.stdin:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent owns this process's lifetime
     if args.record is not None:
         code = replay(args, options, stop)
     elif args.stdin:

@@ -25,8 +25,9 @@ from viz.options import VizOptions
 from viz.pipe import write_frame
 from world.model.scenario import Scenario
 from world.model.steps import StepTelemetry
+from world.runtime.served import encode_scenario
 from world.runtime.spawn import child_environment
-from world.runtime.wire import encode_scenario, encode_telemetry
+from world.runtime.telemetry import encode_telemetry
 
 log = logging.getLogger("viz")
 MAX_PENDING_STEPS = 2_000

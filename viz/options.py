@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from world.runtime.wire import KeySpace
+    from world.runtime.keys import KeySpace
 
 DEFAULT_RECORDING = Path("formation.rrd")
 DEFAULT_GRPC_PORT = 9876

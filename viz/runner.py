@@ -1,4 +1,4 @@
-"""The logger process's body: its stop signal, its sinks, and the record and pipe sources."""
+"""The logger process's body: its sinks, and the record and pipe sources."""
 
 from __future__ import annotations
 
@@ -6,7 +6,6 @@ import argparse
 import logging
 import os
 import queue
-import signal
 import sys
 import threading
 import time
@@ -18,6 +17,7 @@ from viz.pipe import FrameError, read_frame
 from viz.scene import TelemetryError, check_telemetry
 from world.model.scenario import Scenario, ScenarioError, load_scenario, scenario_from_json
 from world.model.steps import StepTelemetry
+from world.runtime.session import StopFlag
 
 EXIT_OK = 0
 EXIT_FAILED = 1
@@ -32,33 +32,6 @@ log = logging.getLogger("viz")
 def fail(message: str) -> NoReturn:
     print(f"viz: error: {message}", file=sys.stderr)
     raise SystemExit(EXIT_BAD_INPUT)
-
-
-class StoppedError(Exception):
-    """SIGINT or SIGTERM arrived."""
-
-
-class Stop:
-    """Set by SIGTERM, and by SIGINT unless a parent owns this process's lifetime (--stdin)."""
-
-    def __init__(self) -> None:
-        self.signal: int | None = None
-
-    def install(self, *, sigint: bool) -> Stop:
-        signal.signal(signal.SIGTERM, self._handle)
-        signal.signal(signal.SIGINT, self._handle if sigint else signal.SIG_IGN)
-        return self
-
-    def _handle(self, signum: int, frame: Any) -> None:
-        if self.signal is None:
-            self.signal = signum
-
-    def __bool__(self) -> bool:
-        return self.signal is not None
-
-    def check(self) -> None:
-        if self.signal is not None:
-            raise StoppedError(signal.Signals(self.signal).name)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -89,12 +62,12 @@ class Session:
             return
         self.pipeline.submit(telemetry)
 
-    def finish(self, stop: Stop, code: int) -> int:
+    def finish(self, stop: StopFlag, code: int) -> int:
         if self.options.serve_web and not stop:
             print(
                 "viz: the run is over; still serving the web viewer until Ctrl-C", file=sys.stderr
             )
-            stop.install(sigint=True)
+            stop.install()
             while not stop:
                 time.sleep(0.1)
         done = self.pipeline.close()
@@ -114,7 +87,7 @@ class Session:
         return code
 
 
-def replay(args: argparse.Namespace, options: VizOptions, stop: Stop) -> int:
+def replay(args: argparse.Namespace, options: VizOptions, stop: StopFlag) -> int:
     from world.model.record import RunRecord
 
     try:
@@ -134,8 +107,11 @@ def replay(args: argparse.Namespace, options: VizOptions, stop: Stop) -> int:
     return session.finish(stop, EXIT_STOPPED if stop else EXIT_OK)
 
 
-def from_pipe(args: argparse.Namespace, options: VizOptions, stop: Stop) -> int:
-    from world.runtime.wire import Limits, WireError, decode_scenario, decode_telemetry
+def from_pipe(args: argparse.Namespace, options: VizOptions, stop: StopFlag) -> int:
+    from world.runtime.codec import WireError
+    from world.runtime.served import decode_scenario
+    from world.runtime.telemetry import decode_telemetry
+    from world.runtime.wire import Limits
 
     run_id = args.run_id or "inprocess"
     frames: queue.SimpleQueue[bytes | Exception | None] = queue.SimpleQueue()
@@ -185,7 +161,7 @@ def from_pipe(args: argparse.Namespace, options: VizOptions, stop: Stop) -> int:
     return session.finish(stop, code)
 
 
-def _next(frames: queue.SimpleQueue[Any], stop: Stop) -> Any:
+def _next(frames: queue.SimpleQueue[Any], stop: StopFlag) -> Any:
     while not stop:
         try:
             return frames.get(timeout=0.1)

@@ -23,27 +23,30 @@ from viz.runner import (
     EXIT_OK,
     EXIT_STOPPED,
     Session,
-    Stop,
-    StoppedError,
     fail,
     read_scenario_file,
 )
 from world.model.scenario import Scenario
-from world.runtime.session import Inbox, Presence, closing, config_from_args, open_session
-from world.runtime.wire import (
-    DropCounter,
-    KeySpace,
-    Limits,
-    WireError,
-    decode_scenario,
-    decode_telemetry,
+from world.runtime.cli import config_from_args
+from world.runtime.codec import DropCounter, WireError
+from world.runtime.keys import KeySpace
+from world.runtime.served import decode_scenario
+from world.runtime.session import (
+    Inbox,
+    Presence,
+    StopFlag,
+    StopRequestedError,
+    closing,
+    open_session,
 )
+from world.runtime.telemetry import decode_telemetry
+from world.runtime.wire import Limits
 
 log = logging.getLogger("viz")
 QUERY_TIMEOUT_S = 5.0
 
 
-def from_zenoh(args: argparse.Namespace, options: VizOptions, stop: Stop) -> int:
+def from_zenoh(args: argparse.Namespace, options: VizOptions, stop: StopFlag) -> int:
     try:
         keys = KeySpace(args.run_id, args.prefix)
         config = config_from_args(args, listen_default=None, peer_default=None)
@@ -67,7 +70,7 @@ def _run(
     scenario: Scenario | None,
     args: argparse.Namespace,
     options: VizOptions,
-    stop: Stop,
+    stop: StopFlag,
 ) -> int:
     inbox = Inbox()
     telemetry_sub = session.declare_subscriber(keys.telemetry(), inbox.on_sample("telemetry"))
@@ -77,7 +80,7 @@ def _run(
     follower = _Follower(session, keys, inbox, stop)
     try:
         code = follower.follow(scenario, args, options)
-    except StoppedError:
+    except StopRequestedError:
         code = EXIT_STOPPED
     except WireError as exc:
         log.error("%s", exc)
@@ -95,7 +98,9 @@ def _run(
 class _Follower:
     """Follows one run's telemetry into a viz Session (created once the scenario is known)."""
 
-    def __init__(self, session: zenoh.Session, keys: KeySpace, inbox: Inbox, stop: Stop) -> None:
+    def __init__(
+        self, session: zenoh.Session, keys: KeySpace, inbox: Inbox, stop: StopFlag
+    ) -> None:
         self.session = session
         self.keys = keys
         self.inbox = inbox
@@ -112,7 +117,7 @@ class _Follower:
         early: list[object] = []
         deadline = time.perf_counter() + args.startup_timeout
         while not self.presence.world:
-            event = self.inbox.get(self.stop, deadline)  # type: ignore[arg-type]
+            event = self.inbox.get(self.stop, deadline)
             if event is None:
                 log.error("no world for run %s after %g s", self.keys.run_id, args.startup_timeout)
                 return EXIT_FAILED
@@ -131,7 +136,7 @@ class _Follower:
         if any(self._take(payload) == last for payload in early):
             return EXIT_OK
         while True:
-            event = self.inbox.get(self.stop, None)  # type: ignore[arg-type]
+            event = self.inbox.get(self.stop, None)
             assert event is not None  # without a deadline, get returns an event or raises
             kind, tag, value = event
             if kind == "presence":
@@ -155,7 +160,7 @@ class _Follower:
     def _drain(self) -> None:
         """Telemetry that was still on its way when the world's token went."""
         deadline = time.perf_counter() + DRAIN_S
-        while (event := self.inbox.get(self.stop, deadline)) is not None:  # type: ignore[arg-type]
+        while (event := self.inbox.get(self.stop, deadline)) is not None:
             if event[0] == "data":
                 self._take(event[2])
 

@@ -21,10 +21,11 @@ from world.runtime.cli import (
     fail,
     setup_logging,
 )
+from world.runtime.codec import WireError
+from world.runtime.keys import KeySpace
 from world.runtime.options import add_run_option_arguments, run_options_from_args
 from world.runtime.process import run_world
 from world.runtime.session import DEFAULT_ENDPOINT, StopFlag, check_endpoint
-from world.runtime.wire import KeySpace, WireError
 
 
 def build_parser() -> argparse.ArgumentParser:

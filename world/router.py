@@ -13,8 +13,8 @@ import time
 import zenoh
 
 from world.runtime.cli import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_OK
+from world.runtime.codec import WireError
 from world.runtime.session import DEFAULT_ENDPOINT, StopFlag, open_session, session_config
-from world.runtime.wire import WireError
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -32,7 +32,10 @@ from world.model.plant import aged_plan
 from world.model.scenario import Scenario
 from world.model.steps import StepReport, StepResult, report_from_result
 from world.runtime.cli import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_OK, EXIT_STOPPED
+from world.runtime.codec import DropCounter, WireError
+from world.runtime.keys import KeySpace
 from world.runtime.options import RunOptions
+from world.runtime.served import ServedRun, decode_served_run
 from world.runtime.session import (
     Inbox,
     Presence,
@@ -43,15 +46,7 @@ from world.runtime.session import (
     freeze_heap,
     open_session,
 )
-from world.runtime.wire import (
-    DropCounter,
-    KeySpace,
-    ServedRun,
-    WireError,
-    decode_served_run,
-    encode_best,
-    encode_report,
-)
+from world.runtime.wire import encode_best, encode_report
 
 log = logging.getLogger("agent")
 

@@ -18,16 +18,10 @@ from agents.mpc.solver import Exchange
 from agents.runtime.options import AgentOptions
 from world.model.plant import aged_plan
 from world.model.scenario import Scenario
+from world.runtime.codec import DropCounter, WireError
+from world.runtime.keys import KeySpace
 from world.runtime.session import Event, Inbox, Presence, RunFailedError, StopFlag
-from world.runtime.wire import (
-    DropCounter,
-    KeySpace,
-    Limits,
-    StateMessage,
-    WireError,
-    decode_best,
-    decode_state,
-)
+from world.runtime.wire import Limits, StateMessage, decode_best, decode_state
 
 log = logging.getLogger("agent")
 

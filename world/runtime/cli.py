@@ -14,8 +14,9 @@ from typing import NoReturn
 
 import zenoh
 
+from world.runtime.codec import WireError
+from world.runtime.keys import DEFAULT_PREFIX
 from world.runtime.session import LOOPBACK_ANY_PORT, session_config
-from world.runtime.wire import DEFAULT_PREFIX, WireError
 
 EXIT_OK = 0
 EXIT_FAILED = 1

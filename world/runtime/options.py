@@ -13,7 +13,8 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-from world.runtime.wire import MAX_LEAD_IN_S, WireError
+from world.runtime.codec import WireError
+from world.runtime.wire import MAX_LEAD_IN_S
 
 MODES = ("lockstep", "realtime")
 # Realtime: the report must be at the world before its tick; this covers finishing the step,

@@ -27,8 +27,11 @@ from world.model.record import RunRecord, record_of
 from world.model.scenario import Scenario
 from world.model.steps import ClosedLoop
 from world.runtime.cli import EXIT_FAILED, EXIT_OK, EXIT_STOPPED
+from world.runtime.codec import DropCounter, StaleStepError, WireError
 from world.runtime.host_cpu import CpuTimes, cpu_shares, read_cpu_times
+from world.runtime.keys import KeySpace
 from world.runtime.options import RunOptions
+from world.runtime.served import encode_scenario
 from world.runtime.session import (
     Event,
     Inbox,
@@ -40,18 +43,8 @@ from world.runtime.session import (
     freeze_heap,
     open_session,
 )
-from world.runtime.wire import (
-    DropCounter,
-    KeySpace,
-    Limits,
-    StaleStepError,
-    StepReport,
-    WireError,
-    decode_report,
-    encode_scenario,
-    encode_state,
-    encode_telemetry,
-)
+from world.runtime.telemetry import encode_telemetry
+from world.runtime.wire import Limits, StepReport, decode_report, encode_state
 
 log = logging.getLogger("world")
 

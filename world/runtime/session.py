@@ -16,7 +16,8 @@ from typing import Any
 
 import zenoh
 
-from world.runtime.wire import KeySpace, WireError
+from world.runtime.codec import WireError
+from world.runtime.keys import KeySpace
 
 MODES = ("peer", "client", "router")
 LOOPBACK_ANY_PORT = "tcp/127.0.0.1:0"
