@@ -15,7 +15,8 @@ import numpy as np
 from agents.inprocess import run_inprocess
 from agents.mpc.problem import step_problem
 from agents.mpc.solver import robot_rng, solve_step
-from world.model.scenario import Scenario, default_scenario, with_overrides
+from world.model.scenario import Scenario
+from world.model.scenario_file import default_scenario, with_overrides
 from world.runtime.host_cpu import describe_shares, interval_shares_percent, read_cpu_times
 from world.runtime.wire import Limits, decode_best, encode_best
 

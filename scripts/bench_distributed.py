@@ -25,7 +25,8 @@ from agents.inprocess import run_inprocess
 from scripts.cli import check_duration
 from scripts.distributed import free_port
 from world.model.record import RunRecord
-from world.model.scenario import Scenario, default_scenario, with_overrides
+from world.model.scenario import Scenario
+from world.model.scenario_file import default_scenario, with_overrides
 from world.runtime.codec import WireError
 from world.runtime.host_cpu import describe_shares, step_shares_percent
 from world.runtime.keys import KeySpace, new_run_id

@@ -37,7 +37,7 @@ from viz.live import LoggerProcess
 from viz.options import VizOptions
 from viz.sinks import wait_listening
 from world.model.record import MACHINE_FIELDS, RunRecord
-from world.model.scenario import default_scenario, with_overrides
+from world.model.scenario_file import default_scenario, with_overrides
 from world.model.steps import StepTelemetry
 from world.runtime.cli import fail
 

@@ -8,13 +8,8 @@ import time
 from pathlib import Path
 from typing import TextIO
 
-from world.model.scenario import (
-    Scenario,
-    ScenarioError,
-    default_scenario,
-    load_scenario,
-    with_overrides,
-)
+from world.model.scenario import Scenario, ScenarioError
+from world.model.scenario_file import default_scenario, load_scenario, with_overrides
 from world.runtime.cli import fail
 
 

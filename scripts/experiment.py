@@ -33,7 +33,8 @@ from world.model.convergence import (
     scenario_windows,
 )
 from world.model.record import RunRecord
-from world.model.scenario import Scenario, ScenarioError, scenario_from_dict, scenario_from_json
+from world.model.scenario import Scenario, ScenarioError
+from world.model.scenario_file import scenario_from_dict, scenario_from_json
 from world.runtime.cli import fail
 
 

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from world.model.scenario import default_scenario, with_overrides
+from world.model.scenario_file import default_scenario, with_overrides
 from world.runtime.cli import fail
 from world.runtime.spawn import PROJECT_ROOT as ROOT
 from world.runtime.spawn import child_environment

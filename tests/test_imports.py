@@ -5,17 +5,19 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
+from helpers import ROOT
 
 from world.runtime.spawn import child_environment
 
-ROOT = Path(__file__).resolve().parents[1]
 MATH_MODULES = [
     "world.model.unicycle",
     "world.model.errors",
     "world.model.scenario",
+    "world.model.scenario_file",
+    "world.model.steps",
+    "world.model.convergence",
     "world.model.reference",
     "world.model.record",
     "world.model.plant",

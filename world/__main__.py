@@ -5,9 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from world.model.scenario import (
-    Scenario,
-    ScenarioError,
+from world.model.scenario import Scenario, ScenarioError
+from world.model.scenario_file import (
     default_scenario,
     load_scenario,
     scenario_from_json,

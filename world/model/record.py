@@ -15,7 +15,8 @@ from typing import Any
 import numpy as np
 
 from world.model.errors import error_norm, performance_index, robot_errors
-from world.model.scenario import Scenario, scenario_from_json
+from world.model.scenario import Scenario
+from world.model.scenario_file import scenario_from_json
 from world.model.steps import (
     LIVE_FIELDS,
     ROBOT_STEP_FIELDS,

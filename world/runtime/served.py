@@ -9,7 +9,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from world.model.scenario import Scenario, ScenarioError, scenario_from_json
+from world.model.scenario import Scenario, ScenarioError
+from world.model.scenario_file import scenario_from_json
 from world.runtime.codec import (
     Payload,
     WireError,
