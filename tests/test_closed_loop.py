@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import assert_same_record, small_scenario
 
 from agents.inprocess import run_inprocess
 from agents.mpc.ccpso import init_swarm, run_generation
@@ -17,31 +17,20 @@ from agents.mpc.problem import (
     neighbourhood_numpy,
     plan_costs,
     plan_costs_numpy,
-    repair_and_cost,
     step_problem,
 )
 from agents.mpc.repair import repair_plans
 from agents.mpc.solver import robot_rng
 from world.model.errors import error_norm, performance_index, robot_errors
-from world.model.record import MACHINE_FIELDS, RunRecord
-from world.model.scenario import Scenario, default_scenario, scenario_from_dict
-
-
-def small_scenario(robots: int = 3, duration_s: float = 2.0, **ccpso: object) -> Scenario:
-    data = default_scenario(robots).to_dict()
-    data["run"]["duration_s"] = duration_s
-    data["ccpso"].update({"particles": 12, "generations": 15, **ccpso})
-    return scenario_from_dict(data)
+from world.model.record import RunRecord
+from world.model.scenario_file import default_scenario, scenario_from_dict
 
 
 def test_same_seed_gives_bit_identical_records() -> None:
     scenario = small_scenario()
     first = run_inprocess(scenario)
     second = run_inprocess(scenario)
-    for f in fields(RunRecord):
-        if f.name in MACHINE_FIELDS:  # wall times: the fields that are not deterministic
-            continue
-        np.testing.assert_array_equal(getattr(first, f.name), getattr(second, f.name), f.name)
+    assert_same_record(first, second)  # but for wall times: the fields that are not deterministic
 
 
 def test_another_seed_gives_another_run() -> None:
@@ -104,29 +93,12 @@ def test_sparse_graph_with_padding_runs() -> None:
     assert np.all(np.isfinite(record.states))
 
 
-def test_fused_repair_and_cost_equals_repair_then_cost_bit_for_bit() -> None:
-    scenario = default_scenario()
-    rng = np.random.default_rng(9)
-    states = np.array(scenario.initial) + rng.normal(scale=0.3, size=(5, 3))
-    problem = step_problem(scenario, 30, states, tuple(range(5)))
-    uniform = np.stack([robot_rng(1, j).random((50, 10, 2)) for j in range(5)])
-    swarm = init_swarm(problem, uniform, None)
-    nbh = neighbourhood(problem, np.stack([swarm.position[:, 3], swarm.position[:, 4]], axis=1))
-    separate = repair_plans(
-        problem.state, swarm.position, nbh.desired[:, -1], 0.2, np.pi / 2, at_target_m=0.01
-    )
-    fused_plans = swarm.position.copy()
-    ok, cost = repair_and_cost(problem, nbh, fused_plans, 0.01)
-    np.testing.assert_array_equal(fused_plans, separate.plans)
-    np.testing.assert_array_equal(ok, separate.ok)
-    np.testing.assert_array_equal(cost, plan_costs(problem, nbh, separate.plans))
-
-
 @pytest.mark.parametrize("repair", [True, False])
 def test_one_call_generation_equals_the_kernels_one_by_one(repair: bool) -> None:
-    """run_generation (one compiled call, the bests' rollouts kept) gives the bits of
-    neighbourhood, repair_and_cost (or plan_costs), re-costing the bests from scratch and the
-    PSO move, called one after the other."""
+    """run_generation (one compiled call: each repaired plan's rollout redone only from the
+    first omega the repair changed, the bests' rollouts kept) gives the bits of neighbourhood,
+    repair_plans, plan_costs from fresh rollouts, re-costing the bests from scratch and the PSO
+    move, called one after the other."""
     scenario = default_scenario()
     config = dataclasses.replace(scenario.ccpso, repair=repair)
     rng = np.random.default_rng(3)
@@ -142,10 +114,19 @@ def test_one_call_generation_equals_the_kernels_one_by_one(repair: bool) -> None
         run_generation(problem, fused, nbr_plans, config, pair)
 
         nbh = neighbourhood(problem, nbr_plans)
+        ok = np.zeros((5, 50), dtype=bool)
         if repair:
-            ok, cost = repair_and_cost(problem, nbh, steps.position, config.at_target_m)
-        else:
-            ok, cost = np.zeros((5, 50), dtype=bool), plan_costs(problem, nbh, steps.position)
+            repaired = repair_plans(
+                problem.state,
+                steps.position,
+                nbh.desired[:, -1],
+                problem.dt_s,
+                problem.omega_max_radps,
+                at_target_m=config.at_target_m,
+            )
+            steps.position[:] = repaired.plans
+            ok = repaired.ok
+        cost = plan_costs(problem, nbh, steps.position)
         if generation > 0:
             steps.best_cost[:] = plan_costs(problem, nbh, steps.best_position)
             steps.global_cost[:] = plan_costs(problem, nbh, steps.global_best[:, None])[:, 0]

@@ -16,12 +16,13 @@ import sys
 import textwrap
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
-import rerun_cli
+from helpers import ENV, ROOT, assert_same_record, free_port, small_scenario
+from recordings import RERUN, Entity, read_rrd, verify
 
 from agents.inprocess import run_inprocess
 from viz import recording as rec
@@ -29,18 +30,14 @@ from viz.live import LoggerProcess
 from viz.options import VizOptions, VizOptionsError, logger_argv
 from viz.pipe import write_frame
 from viz.scene import step_scene
-from world.model.record import MACHINE_FIELDS, RunRecord
-from world.model.scenario import Scenario, default_scenario, scenario_from_dict
-from world.model.steps import StepTelemetry
+from viz.static_scene import about_markdown
+from world.model.record import RunRecord
+from world.model.scenario import Scenario
+from world.model.scenario_file import default_scenario
+from world.model.steps import LIVE_FIELDS, StepTelemetry
 from world.model.unicycle import wrap_angle
-from world.runtime.spawn import child_environment
-from world.runtime.wire import encode_scenario, encode_telemetry
-
-ROOT = Path(__file__).resolve().parents[1]
-# The binary itself: the `rerun` script beside the interpreter runs it as a child, which a kill
-# of the script would orphan.
-RERUN = Path(rerun_cli.__file__).with_name("rerun")
-ENV = child_environment()
+from world.runtime.served import encode_scenario
+from world.runtime.telemetry import encode_telemetry
 
 # Logged at every step k = 0..K-1; the world view's pose entities also at t_K.
 PER_STEP = [
@@ -60,6 +57,7 @@ PER_STEP = [
     rec.REFINED,
     rec.BEST_COST,
     rec.CONVERGENCE_CURVES,
+    *(plot.path for plot in rec.FIELD_PLOTS),  # a new field's series too
 ]
 WITH_FINAL = [
     rec.ROBOT_POSE,
@@ -72,56 +70,13 @@ WITH_FINAL = [
 STATIC = [rec.REFERENCE_PATH, rec.ABOUT, rec.WORLD, rec.CONVERGENCE_AXES, rec.FORMATION_SCREEN]
 
 
-def tiny_scenario(robots: int = 3, duration_s: float = 2.0) -> Scenario:
-    data = default_scenario(robots).to_dict()
-    data["run"]["duration_s"] = duration_s
-    data["ccpso"].update({"particles": 12, "generations": 15})
-    return scenario_from_dict(data)
-
-
 @pytest.fixture(scope="module")
 def tiny_record() -> RunRecord:
-    return run_inprocess(tiny_scenario())
+    return run_inprocess(small_scenario())
 
 
 # ---------------------------------------------------------------------------------------------
 # Reading recordings back
-
-
-@dataclass
-class Entity:
-    static: bool = False
-    steps: list[int] = field(default_factory=list)
-    times_s: list[float] = field(default_factory=list)
-    timelines: set[str] = field(default_factory=set)
-    columns: dict[str, list[object]] = field(default_factory=dict)
-
-
-def read_rrd(path: Path) -> dict[str, Entity]:
-    """Every entity of the recording: static or not, its steps and times, its column values."""
-    from rerun.chunk import RrdReader
-
-    out: dict[str, Entity] = {}
-    for chunk in RrdReader(path).store().stream().to_chunks():
-        entity = out.setdefault(chunk.entity_path, Entity())
-        entity.static |= chunk.is_static
-        entity.timelines |= set(chunk.timeline_names)
-        batch = chunk.to_record_batch()
-        order = np.argsort(batch.column("step").to_pylist()) if "step" in batch.schema.names else []
-        for name in batch.schema.names:
-            values = batch.column(name).to_pylist()
-            if len(order):
-                values = [values[i] for i in order]
-            entity.columns.setdefault(name, []).extend(values)
-        if "step" in batch.schema.names:
-            entity.steps = entity.columns["step"]
-            entity.times_s = [t.total_seconds() for t in entity.columns["sim_time"]]
-    return out
-
-
-def verify(path: Path) -> None:
-    done = subprocess.run([str(RERUN), "rrd", "verify", str(path)], capture_output=True, text=True)
-    assert done.returncode == 0, done.stdout + done.stderr
 
 
 def check_complete(path: Path, scenario: Scenario) -> dict[str, Entity]:
@@ -152,9 +107,9 @@ def scalars(entity: Entity) -> np.ndarray:
 def test_desired_points_satisfy_the_identity_of_equation_2() -> None:
     """z_je written out from (2): its position part is (N_j + mu_j)(X_jd - X_j), and e_j is it
     rotated into the robot frame; X_jd from (14) written out as a loop."""
-    scenario = tiny_scenario(robots=4)
+    scenario = small_scenario(robots=4)
     rng = np.random.default_rng(7)
-    record = run_inprocess(tiny_scenario(robots=4, duration_s=0.4))
+    record = run_inprocess(small_scenario(robots=4, duration_s=0.4))
     telemetry = record.telemetry(1)
     states = rng.normal(size=(4, 3)) * [2.0, 2.0, 3.0]
     telemetry = type(telemetry)(**{**telemetry.__dict__, "states": states})
@@ -263,11 +218,21 @@ def test_viz_imports_no_agents_and_its_options_no_rerun() -> None:
 def test_viewer_text_is_ascii() -> None:
     """The viewer's font lacks most mathematical glyphs and aborts on one (seen: U+1D40), so
     every string the viewer shows (view names, series names, labels, the text panel) is ASCII."""
-    for name in ("recording.py", "blueprint.py"):
+    for name in ("recording.py", "static_scene.py", "blueprint.py"):
         text = (ROOT / "viz" / name).read_text()
         bad = sorted({c for c in text if ord(c) > 127})
         assert not bad, f"{name}: {bad}"
-    assert rec.about_markdown(default_scenario()).isascii()
+    assert about_markdown(default_scenario()).isascii()
+
+
+def test_every_live_field_is_plotted_or_drawn_elsewhere() -> None:
+    """A field added to ROBOT_STEP_FIELDS reaches the viewer: a FieldPlot or DRAWN_ELSEWHERE."""
+    live = {f.name for f in LIVE_FIELDS}
+    plotted = {plot.field for plot in rec.FIELD_PLOTS}
+    assert live - plotted - rec.DRAWN_ELSEWHERE.keys() == set()
+    assert (plotted | rec.DRAWN_ELSEWHERE.keys()) - live == set()  # no stale names
+    paths = [plot.path for plot in rec.FIELD_PLOTS]
+    assert len(set(paths)) == len(paths) and all(p.startswith(f"{rec.PLOTS}/") for p in paths)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -275,7 +240,7 @@ def test_viewer_text_is_ascii() -> None:
 
 
 def test_inprocess_run_records_every_entity_at_every_step(tmp_path: Path) -> None:
-    scenario = tiny_scenario()
+    scenario = small_scenario()
     out = tmp_path / "run.rrd"
     with LoggerProcess(scenario, VizOptions(save=out)) as viz:
         record = run_inprocess(scenario, on_step=viz.submit)
@@ -323,12 +288,15 @@ def test_replay_logs_the_record(tmp_path: Path, tiny_record: RunRecord) -> None:
     np.testing.assert_array_equal(scalars(entities[f"/{rec.GENERATIONS}"]), tiny_record.generations)
     np.testing.assert_array_equal(scalars(entities[f"/{rec.STALE_BESTS}"]), tiny_record.stale_bests)
     np.testing.assert_array_equal(scalars(entities[f"/{rec.REFINED}"]), np.cumsum(refined, axis=0))
-
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
+    for plot in rec.FIELD_PLOTS:  # every field's series against the record
+        field = np.asarray(getattr(tiny_record, plot.field))
+        if plot.kind is rec.PlotKind.LAST_FINITE:
+            expected = np.array([[h[np.isfinite(h)][-1] for h in step] for step in field])
+        elif plot.kind is rec.PlotKind.VALUE:
+            expected = field
+        else:
+            expected = np.cumsum(field if plot.kind is rec.PlotKind.TOTAL_TRUE else ~field, axis=0)
+        np.testing.assert_array_equal(scalars(entities[f"/{plot.path}"]), expected, plot.field)
 
 
 @contextlib.contextmanager
@@ -380,7 +348,7 @@ def test_killing_the_viewer_mid_run_changes_nothing(tmp_path: Path) -> None:
     """The record is bit-identical to a run without Rerun; the file gets every step; the loop's
     wall time is not held up (a blocking sink costs seconds: a spawn that cannot open a window
     about 11 s, a dead gRPC connection 5 s at close)."""
-    scenario = tiny_scenario(duration_s=4.0)
+    scenario = small_scenario(duration_s=4.0)
     plain = run_inprocess(scenario)
     start = time.perf_counter()
     plain = run_inprocess(scenario)
@@ -403,16 +371,14 @@ def test_killing_the_viewer_mid_run_changes_nothing(tmp_path: Path) -> None:
             start = time.perf_counter()
             record = run_inprocess(scenario, on_step=on_step)
             viz_s = time.perf_counter() - start
-    for f in fields(RunRecord):
-        if f.name not in MACHINE_FIELDS:  # wall times: the fields that are not deterministic
-            np.testing.assert_array_equal(getattr(record, f.name), getattr(plain, f.name), f.name)
+    assert_same_record(record, plain)  # but for wall times: the fields that are not deterministic
     assert viz.dropped == 0 and viz.process.returncode == 0
     check_complete(out, scenario)
     assert viz_s - waited_s < 2 * plain_s + 0.5, (viz_s, waited_s, plain_s)
 
 
 def test_a_viewer_that_never_answers_does_not_hold_up_the_run(tmp_path: Path) -> None:
-    scenario = tiny_scenario()
+    scenario = small_scenario()
     out = tmp_path / "run.rrd"
     url = f"rerun+http://127.0.0.1:{free_port()}/proxy"  # nobody listens there
     start = time.perf_counter()
@@ -429,7 +395,7 @@ DRIVER = textwrap.dedent(
     import sys, time
     from dataclasses import replace
     from pathlib import Path
-    from tests.test_viz import tiny_scenario
+    from tests.helpers import small_scenario
     from viz.live import LoggerProcess
     from viz.options import VizOptions
     from world.model.record import RunRecord
@@ -438,7 +404,7 @@ DRIVER = textwrap.dedent(
     # for up to 60 s, so that the signal finds the loop running however late the test reads
     # its output (a 3 s loop once ended before the test had read step 5).
     record = RunRecord.load(sys.argv[2])
-    scenario = tiny_scenario(duration_s=400.0)
+    scenario = small_scenario(duration_s=400.0)
     with LoggerProcess(scenario, VizOptions(save=Path(sys.argv[1]))) as viz:
         try:
             for k in range(scenario.step_count):
@@ -507,21 +473,23 @@ def test_sigterm_to_the_logger_closes_the_recording(tmp_path: Path, tiny_record:
 # A distributed run
 
 
-def test_distributed_run_is_recorded_and_a_killed_viewer_changes_nothing(tmp_path: Path) -> None:
+def test_distributed_run_is_recorded_and_a_killed_viewer_changes_nothing(
+    tmp_path: Path, endpoint: str
+) -> None:
     """World, three agents and the logger (file + viewer) on loopback; the viewer is SIGKILLed
     mid-run. The record equals the in-process run's, the file holds every step."""
     import zenoh
 
     from viz.options import viz_token_key
+    from world.runtime.keys import KeySpace
     from world.runtime.session import session_config
-    from world.runtime.wire import KeySpace, decode_telemetry
+    from world.runtime.telemetry import decode_telemetry
 
-    scenario = tiny_scenario(duration_s=4.0)
+    scenario = small_scenario(duration_s=4.0)
     scenario_file = tmp_path / "scenario.json"
     scenario_file.write_text(scenario.to_json())
     expected = run_inprocess(scenario)
     keys = KeySpace("viz-test")
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
     out, npz = tmp_path / "run.rrd", tmp_path / "run.npz"
     common = ["--run-id", keys.run_id]
     procs: list[subprocess.Popen[bytes]] = []
@@ -580,11 +548,7 @@ def test_distributed_run_is_recorded_and_a_killed_viewer_changes_nothing(tmp_pat
                     proc.wait()
     assert viewer.poll() is not None and 2 in steps  # killed at step 2 of 20
     record = RunRecord.load(npz)
-    for f in fields(RunRecord):
-        if f.name not in MACHINE_FIELDS | {"dropped_messages"}:
-            np.testing.assert_array_equal(
-                getattr(record, f.name), getattr(expected, f.name), f.name
-            )
+    assert_same_record(record, expected, ignore=frozenset({"dropped_messages"}))
     entities = check_complete(out, scenario)
     np.testing.assert_array_equal(
         scalars(entities[f"/{rec.ERROR_FORMATION}"])[:, 0], record.error[:-1]

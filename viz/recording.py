@@ -1,18 +1,22 @@
-"""Log a run to a Rerun recording stream: static scene once, then one StepTelemetry per step.
+"""Log a run's steps to a Rerun recording stream: one StepTelemetry per step, after the static
+scene (viz/static_scene.py).
 
 Everything sits on simulation time: the duration timeline `sim_time` (t_k in seconds) and the
-sequence timeline `step` (k). Wall-clock `log_time` is switched off.
+sequence timeline `step` (k). Wall-clock `log_time` is switched off. FIELD_PLOTS says how each
+live field of world/model/steps.py's ROBOT_STEP_FIELDS is plotted.
 """
 
 from __future__ import annotations
 
+import enum
 import time
+from dataclasses import dataclass
 
 import numpy as np
 import rerun as rr
 
 from viz import style
-from viz.scene import graph_edges, reference_path, step_scene
+from viz.scene import StepScene, graph_edges, step_scene
 from world.model.plant import advance_plant
 from world.model.scenario import Scenario
 from world.model.steps import StepTelemetry
@@ -55,7 +59,8 @@ DEADLINE_MISSES = "plots/solver/deadline_misses"
 INPUTS_MISSING = "plots/solver/inputs_missing"
 STALE_BESTS = "plots/solver/stale_bests"
 REFINED = "plots/solver/refined"
-RUNNING_TOTALS = (DEADLINE_MISSES, INPUTS_MISSING, REFINED)
+UNREPAIRED = "plots/solver/unrepaired"
+COMPUTE_S = "plots/solver/compute_s"
 BEST_COST = "plots/solver/best_cost"
 CONVERGENCE = "convergence"
 CONVERGENCE_AXES = "convergence/axes"
@@ -69,8 +74,48 @@ CHART_WIDTH = 3.6
 CHART_TOP = 1.2
 
 
-def robot_labels(count: int) -> list[str]:
-    return [str(j) for j in range(count)]
+class PlotKind(enum.Enum):
+    """How a field's (M, ...) value at step k becomes its (M,) series values."""
+
+    VALUE = "the value"
+    TOTAL_TRUE = "steps 0..k at which it was True"
+    TOTAL_FALSE = "steps 0..k at which it was False"
+    LAST_FINITE = "the last finite entry of a history (NaN if none)"
+
+
+@dataclass(frozen=True)
+class FieldPlot:
+    """A live field of ROBOT_STEP_FIELDS drawn as one series per robot at entity `path`.
+
+    tab: its tab's title among the solver plots, or None where a view of a parent entity shows
+    it; points: markers instead of lines; legend: appended to "robot j" in the series' names.
+    """
+
+    field: str
+    path: str
+    kind: PlotKind
+    tab: str | None = None
+    points: bool = False
+    legend: str = ""
+
+
+# Every live field is plotted here or named in DRAWN_ELSEWHERE; tests/test_viz.py checks it.
+# fmt: off
+FIELD_PLOTS: tuple[FieldPlot, ...] = (
+    FieldPlot("opening_residual", RESIDUAL_BEFORE, PlotKind.VALUE, legend=" before"),
+    FieldPlot("terminal_residual", RESIDUAL_AFTER, PlotKind.VALUE, points=True, legend=" after"),
+    FieldPlot("generations", GENERATIONS, PlotKind.VALUE, "Generations completed"),
+    FieldPlot("cost_history", BEST_COST, PlotKind.LAST_FINITE, "Best cost J_j"),
+    FieldPlot("deadline_met", DEADLINE_MISSES, PlotKind.TOTAL_FALSE, "Deadline misses (total)"),
+    FieldPlot("input_missing", INPUTS_MISSING, PlotKind.TOTAL_TRUE, "Inputs missing (total)"),
+    FieldPlot("stale_bests", STALE_BESTS, PlotKind.VALUE, "Stale neighbour bests used (per step)"),
+    FieldPlot("refined", REFINED, PlotKind.TOTAL_TRUE, "Refined plans applied (total)"),
+    FieldPlot("repaired", UNREPAIRED, PlotKind.TOTAL_FALSE, "Plans not repaired (total)"),
+    FieldPlot("compute_s", COMPUTE_S, PlotKind.VALUE, "Optimisation wall time (s)"),
+)
+# fmt: on
+# Live fields drawn by code of their own (besides or instead of a series): field -> entity.
+DRAWN_ELSEWHERE: dict[str, str] = {"cost_history": CONVERGENCE_CURVES}
 
 
 def new_stream(recording_id: str, *, file: bool = False) -> rr.RecordingStream:
@@ -87,175 +132,75 @@ def new_stream(recording_id: str, *, file: bool = False) -> rr.RecordingStream:
 
 
 class RunLogger:
-    """Writes one run to one recording stream; the stream's sinks are the caller's business.
+    """Writes one run's steps to one recording stream; the stream's sinks are the caller's business.
 
-    Call log_static once, then log_step for each step in order (steps may be missing). After
-    the last step the logger adds the true states at t_K, from the plant and the last inputs.
-    Styles (colours, sizes, labels, draw order) are static components, logged once; each step
-    logs geometry and values only. (A static component shadows a temporal one of the same
-    entity, so no component is logged both ways.)
+    Log the static scene first (viz.static_scene.log_static), then call log_step for each step
+    in order (steps may be missing). After the last step the logger adds the true states at t_K,
+    from the plant and the last inputs. Each step logs geometry and values only: their styles are
+    static components. (A static component shadows a temporal one of the same entity, so no
+    component is logged both ways.)
     """
 
     def __init__(self, stream: rr.RecordingStream, scenario: Scenario) -> None:
         self.stream = stream
         self.scenario = scenario
         self.count = scenario.robot_count
-        self._colors = style.robot_colors(self.count)
         self._edges = graph_edges(scenario)
         self._leaders = np.array(scenario.leaders, dtype=np.intp)
         self._previous_xy_m: np.ndarray | None = None
-        # Running totals per robot of the per-step flags counted in the solver plots.
-        self._totals = {path: np.zeros(self.count) for path in RUNNING_TOTALS}
+        # Running totals per robot of the fields plotted as counts of steps.
+        self._totals = {
+            p.path: np.zeros(self.count)
+            for p in FIELD_PLOTS
+            if p.kind in (PlotKind.TOTAL_TRUE, PlotKind.TOTAL_FALSE)
+        }
         self._rows: dict[str, _Rows] = {}
         self._sent_at = time.monotonic()
         self.send_interval_s = SEND_INTERVAL_S
-
-    # ---------------------------------------------------------------------------------------
-    def log_static(self) -> None:
-        """Frames, the reference path, every entity's style, the series' names, the text panel."""
-        log = self.stream.log
-        colors = self._colors
-        labels = robot_labels(self.count)
-        names = [f"robot {j}" for j in range(self.count)]
-        # Rerun's 2-D views draw y downwards (image convention, rerun issue #1387); the world
-        # frame has y up, so the screen sees it through a mirror.
-        for mirrored in (WORLD, CONVERGENCE, FORMATION_SCREEN):
-            log(mirrored, rr.Transform3D(scale=[1.0, -1.0, 1.0]), static=True)
-        log(
-            REFERENCE_PATH,
-            rr.LineStrips2D(
-                [reference_path(self.scenario)],
-                radii=style.PATH_RADIUS_M,
-                colors=[(*style.REFERENCE_RGB, 110)],
-                draw_order=1.0,
-            ),
-            static=True,
-        )
-        styles: dict[str, object] = {
-            ROBOT_POSE: rr.Points2D.from_fields(
-                radii=style.ROBOT_RADIUS_M, colors=colors, labels=labels, draw_order=30.0
-            ),
-            ROBOT_HEADING: rr.Arrows2D.from_fields(radii=0.014, colors=colors, draw_order=29.0),
-            ROBOT_DESIRED: rr.Boxes2D.from_fields(
-                half_sizes=[[style.DESIRED_HALF_SIZE_M] * 2] * self.count,
-                colors=colors,
-                radii=0.01,
-                draw_order=20.0,
-            ),
-            ROBOT_TO_DESIRED: rr.LineStrips2D.from_fields(
-                radii=0.006, colors=colors, draw_order=15.0
-            ),
-            ROBOT_PLAN: rr.LineStrips2D.from_fields(
-                radii=style.PLAN_RADIUS_M,
-                colors=[style.lighter(c) for c in colors],
-                draw_order=10.0,
-            ),
-            ROBOT_TRAIL: rr.LineStrips2D.from_fields(
-                radii=style.TRAIL_RADIUS_M, colors=colors, draw_order=8.0
-            ),
-            FORMATION_CENTRE: rr.Points2D.from_fields(
-                radii=style.CENTRE_RADIUS_M, colors=[style.CENTRE_RGB], draw_order=25.0
-            ),
-            GRAPH_EDGES: rr.LineStrips2D.from_fields(
-                radii=style.GRAPH_RADIUS_M, colors=[style.GRAPH_RGBA], draw_order=5.0
-            ),
-            LEADER_LINKS: rr.LineStrips2D.from_fields(
-                radii=style.GRAPH_RADIUS_M, colors=[style.LEADER_LINK_RGBA], draw_order=5.0
-            ),
-            REFERENCE_POINT: rr.Points2D.from_fields(
-                radii=style.REFERENCE_RADIUS_M, colors=[style.REFERENCE_RGB], draw_order=26.0
-            ),
-            REFERENCE_HEADING: rr.Arrows2D.from_fields(
-                radii=0.012, colors=[style.REFERENCE_RGB], draw_order=26.0
-            ),
-            CONVERGENCE_CURVES: rr.LineStrips2D.from_fields(radii=0.012, colors=colors),
-            ERROR_FORMATION: rr.SeriesLines(colors=[style.ERROR_RGB], names=["e(t)"], widths=[2.0]),
-            ERROR_ROBOT: rr.SeriesLines(colors=colors, names=names),
-            RESIDUAL_BEFORE: rr.SeriesLines(colors=colors, names=[f"{n} before" for n in names]),
-            RESIDUAL_AFTER: rr.SeriesPoints(
-                colors=colors,
-                names=[f"{n} after" for n in names],
-                markers=["cross"] * self.count,
-                marker_sizes=[3.0] * self.count,
-            ),
-            GENERATIONS: rr.SeriesLines(colors=colors, names=names),
-            DEADLINE_MISSES: rr.SeriesLines(colors=colors, names=names),
-            INPUTS_MISSING: rr.SeriesLines(colors=colors, names=names),
-            STALE_BESTS: rr.SeriesLines(colors=colors, names=names),
-            REFINED: rr.SeriesLines(colors=colors, names=names),
-            BEST_COST: rr.SeriesLines(colors=colors, names=names),
-        }
-        for path, archetype in styles.items():
-            log(path, archetype, static=True)  # type: ignore[arg-type]
-        self._log_chart_axes()
-        log(
-            ABOUT,
-            rr.TextDocument(about_markdown(self.scenario), media_type="text/markdown"),
-            static=True,
-        )
 
     # ---------------------------------------------------------------------------------------
     def log_step(self, telemetry: StepTelemetry) -> None:
         """Step k at t_k: the world view, the time series and the generation-by-generation costs."""
         scene = step_scene(self.scenario, telemetry)
         k, t_s = scene.k, scene.t_s
-        add = self._add
         self._log_world(k, t_s, scene.states, scene.reference)
-        xy = scene.states[:, :2]
-        add(ROBOT_DESIRED, rr.Boxes2D, k, t_s, centers=scene.desired_xy_m)
-        add(
-            ROBOT_TO_DESIRED,
-            rr.LineStrips2D,
-            k,
-            t_s,
-            strips=list(np.stack([xy, scene.desired_xy_m], axis=1)),
-        )
-        add(ROBOT_PLAN, rr.LineStrips2D, k, t_s, strips=list(scene.predicted[..., :2]))
-        if len(self._edges):
-            add(GRAPH_EDGES, rr.LineStrips2D, k, t_s, strips=list(xy[self._edges]))
-        ref_xy = np.broadcast_to(scene.reference[:2], (len(self._leaders), 2))
-        add(
-            LEADER_LINKS,
-            rr.LineStrips2D,
-            k,
-            t_s,
-            strips=list(np.stack([xy[self._leaders], ref_xy], axis=1)),
-        )
-        add(ERROR_FORMATION, rr.Scalars, k, t_s, scalars=[scene.error])
-        add(ERROR_ROBOT, rr.Scalars, k, t_s, scalars=scene.error_robot_q)
-        add(
-            RESIDUAL_BEFORE,
-            rr.Scalars,
-            k,
-            t_s,
-            scalars=np.asarray(telemetry.opening_residual, dtype=float),
-        )
-        add(
-            RESIDUAL_AFTER,
-            rr.Scalars,
-            k,
-            t_s,
-            scalars=np.asarray(telemetry.terminal_residual, dtype=float),
-        )
-        add(GENERATIONS, rr.Scalars, k, t_s, scalars=np.asarray(telemetry.generations, dtype=float))
-        flags = {
-            DEADLINE_MISSES: ~np.asarray(telemetry.deadline_met, dtype=bool),
-            INPUTS_MISSING: np.asarray(telemetry.input_missing, dtype=bool),
-            REFINED: np.asarray(telemetry.refined, dtype=bool),
-        }
-        for path, flag in flags.items():
-            self._totals[path] += flag
-            add(path, rr.Scalars, k, t_s, scalars=self._totals[path].copy())
-        add(STALE_BESTS, rr.Scalars, k, t_s, scalars=np.asarray(telemetry.stale_bests, dtype=float))
-        history = np.asarray(telemetry.cost_history, dtype=float)
-        add(BEST_COST, rr.Scalars, k, t_s, scalars=last_finite(history))
-        add(CONVERGENCE_CURVES, rr.LineStrips2D, k, t_s, strips=convergence_curves(history))
+        self._log_targets(scene)
+        self._add(ERROR_FORMATION, rr.Scalars, k, t_s, scalars=[scene.error])
+        self._add(ERROR_ROBOT, rr.Scalars, k, t_s, scalars=scene.error_robot_q)
+        for plot in FIELD_PLOTS:
+            values = self._series(plot, np.asarray(getattr(telemetry, plot.field)))
+            self._add(plot.path, rr.Scalars, k, t_s, scalars=values)
+        curves = convergence_curves(np.asarray(telemetry.cost_history, dtype=float))
+        self._add(CONVERGENCE_CURVES, rr.LineStrips2D, k, t_s, strips=curves)
         last = self.scenario.step_count - 1
         if k == last:
             after = advance_plant(self.scenario, scene.states, np.asarray(telemetry.inputs))
             self.log_final_states(last + 1, (last + 1) * self.scenario.run.dt_s, after)
         if time.monotonic() - self._sent_at >= self.send_interval_s:
             self.flush()
+
+    def _series(self, plot: FieldPlot, value: np.ndarray) -> np.ndarray:
+        """(M,) the values of `plot`'s series at this step, from the field's (M, ...) value."""
+        if plot.kind is PlotKind.LAST_FINITE:
+            return last_finite(value.astype(float))
+        if plot.kind is PlotKind.VALUE:
+            return value.astype(float)
+        total = self._totals[plot.path]
+        total += value.astype(bool) == (plot.kind is PlotKind.TOTAL_TRUE)
+        return total.copy()
+
+    def _log_targets(self, scene: StepScene) -> None:
+        """Desired points, the links to them, the plans, the graph and the leaders' links."""
+        k, t_s, add = scene.k, scene.t_s, self._add
+        xy, desired = scene.states[:, :2], scene.desired_xy_m
+        add(ROBOT_DESIRED, rr.Boxes2D, k, t_s, centers=desired)
+        add(ROBOT_TO_DESIRED, rr.LineStrips2D, k, t_s, strips=list(np.stack([xy, desired], 1)))
+        add(ROBOT_PLAN, rr.LineStrips2D, k, t_s, strips=list(scene.predicted[..., :2]))
+        if len(self._edges):
+            add(GRAPH_EDGES, rr.LineStrips2D, k, t_s, strips=list(xy[self._edges]))
+        ref_xy = np.broadcast_to(scene.reference[:2], (len(self._leaders), 2))
+        links = list(np.stack([xy[self._leaders], ref_xy], axis=1))
+        add(LEADER_LINKS, rr.LineStrips2D, k, t_s, strips=links)
 
     def flush(self) -> None:
         """Send the buffered rows: one send_columns call per entity."""
@@ -269,35 +214,6 @@ class RunLogger:
         if rows is None:
             rows = self._rows[path] = _Rows(path, archetype)
         rows.add(k, t_s, fields)
-
-    def _log_chart_axes(self) -> None:
-        generations = self.scenario.ccpso.generations
-        grid = [[[0.0, y], [CHART_WIDTH, y]] for y in (0.0, 0.5, 1.0)]
-        frame = [[0.0, 0.0], [0.0, CHART_TOP], [CHART_WIDTH, CHART_TOP], [CHART_WIDTH, 0.0]]
-        self.stream.log(
-            CONVERGENCE_AXES,
-            rr.LineStrips2D([*grid, frame], radii=0.004, colors=[style.GRAPH_RGBA]),
-            static=True,
-        )
-        # The viewer draws a label below its point: the points sit a little above the lines.
-        ticks = [
-            ([-0.15, 0.07], "0"),
-            ([-0.15, 0.57], "0.5"),
-            ([-0.15, 1.07], "1"),
-            ([0.3, -0.04], "generation 1"),
-            ([CHART_WIDTH, -0.04], f"{generations}"),
-        ]
-        self.stream.log(
-            CONVERGENCE_TICKS,
-            rr.Points2D(
-                [p for p, _ in ticks],
-                radii=0.001,
-                labels=[t for _, t in ticks],
-                colors=[style.GRAPH_RGBA],
-                show_labels=True,
-            ),
-            static=True,
-        )
 
     def log_final_states(self, k: int, t_s: float, states: np.ndarray) -> None:
         """The true states at t_K, after the last control step: pose, heading and trail only."""
@@ -391,24 +307,3 @@ def convergence_curves(history: np.ndarray) -> list[np.ndarray]:
         ratio = costs[run] / first if first > 0 else np.zeros(run.sum())
         curves.append(np.stack([x[run], np.clip(ratio, 0.0, CHART_TOP)], axis=-1))
     return curves
-
-
-def about_markdown(scenario: Scenario) -> str:
-    """The legend and the run's settings, for the text panel (ASCII: the viewer's font has no
-    glyph for most mathematical symbols, and it aborts on a missing one)."""
-    c, mpc = scenario.ccpso, scenario.mpc
-    leaders = ", ".join(str(j) for j in scenario.leaders)
-    switches = ", ".join(f"{p.start_s:g} s" for p in scenario.formation[1:]) or "none"
-    return "\n".join(
-        [
-            f"**{scenario.robot_count} robots**, {mpc.optimizer}, repair "
-            f"{'on' if c.repair else 'off'}, seed {scenario.run.seed}, dt {scenario.run.dt_s:g} s, "
-            f"horizon {mpc.horizon_steps} steps, {c.particles} particles x {c.generations} "
-            f"generations; pattern switches at {switches}.",
-            "",
-            "**Dots**: robots (label = index; arrow = heading); **light line**: predicted plan; "
-            "**square**: desired point X_jd; **grey**: communication graph; **gold**: leaders "
-            f"{leaders} see the reference (white dot, arrow = its heading); small white dot: "
-            "formation centre.",
-        ]
-    )

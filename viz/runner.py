@@ -15,7 +15,8 @@ from typing import Any, NoReturn
 from viz.options import VizOptions
 from viz.pipe import FrameError, read_frame
 from viz.scene import TelemetryError, check_telemetry
-from world.model.scenario import Scenario, ScenarioError, load_scenario, scenario_from_json
+from world.model.scenario import Scenario, ScenarioError
+from world.model.scenario_file import load_scenario, scenario_from_json
 from world.model.steps import StepTelemetry
 from world.runtime.session import StopFlag
 

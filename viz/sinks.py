@@ -1,9 +1,8 @@
 """One recording stream and one thread per sink, so that a stuck viewer never holds up the file.
 
-A stream whose viewer never answers buffers up to the batcher's 100 MiB in flight and then
-blocks its log calls (measured with rerun-sdk 0.41). Each
-sink therefore has its own stream, its own thread and its own bounded queue of steps: when a
-sink falls behind, its queue drops steps (counted) and the other sinks are not affected.
+A stream whose viewer never answers ends by blocking its log calls, so each sink has its own
+stream, its own thread and its own bounded queue of steps: when a sink falls behind, its queue
+drops steps (counted) and the other sinks are not affected.
 """
 
 from __future__ import annotations
@@ -25,6 +24,7 @@ import rerun as rr
 from viz.blueprint import default_blueprint
 from viz.options import VizOptions
 from viz.recording import FILE_SEND_INTERVAL_S, RunLogger, new_stream
+from viz.static_scene import log_static
 from world.model.scenario import Scenario
 from world.model.steps import StepTelemetry
 
@@ -33,7 +33,7 @@ log = logging.getLogger("viz")
 FILE_QUEUE_STEPS = 2_000
 VIEWER_QUEUE_STEPS = 2_000
 VIEWER_MEMORY_LIMIT = "25%"
-# How long a viewer may take to accept connections (a spawned one binds in about a second).
+# How long a viewer may take to accept connections, a spawned one included.
 VIEWER_START_TIMEOUT_S = 5.0
 WEB_SERVER_MEMORY_LIMIT = "512MiB"
 _END = object()
@@ -113,7 +113,7 @@ class SinkWorker:
             logger = RunLogger(stream, self.scenario)
             if self.sink.is_file:
                 logger.send_interval_s = FILE_SEND_INTERVAL_S
-            logger.log_static()
+            log_static(stream, self.scenario)
             while True:
                 try:
                     item = self._queue.get(timeout=logger.send_interval_s)
@@ -169,8 +169,8 @@ class ViewerUnreachableError(ConnectionError):
 def wait_listening(url: str, timeout_s: float) -> None:
     """Return once something accepts TCP connections at the URL's host and port.
 
-    A gRPC stream towards an address where nothing listens blocks connect_grpc for 5 s, then
-    buffers up to 100 MiB and blocks (measured): a viewer that is not there fails fast instead.
+    A gRPC stream towards an address where nothing listens blocks and then buffers until it
+    blocks again: a viewer that is not there fails fast instead.
     """
     parts = urllib.parse.urlsplit(url.split("+", 1)[-1] if "+" in url else url)
     host, port = parts.hostname or "127.0.0.1", parts.port or 9876
@@ -190,8 +190,8 @@ def wait_listening(url: str, timeout_s: float) -> None:
 def start_viewer(port: int) -> None:
     """Start the native viewer on port, unless one listens there already.
 
-    Not rr.spawn: while it waits for the viewer to bind (up to about 11 s when no window can
-    open) every other stream of the process waits with it (measured), the file's included.
+    Not rr.spawn: while it waits for the viewer to bind, every other stream of the process
+    waits with it, the file's included.
     The viewer runs in its own session, so that it outlives the run and Ctrl-C in the terminal.
     """
     with socket.socket() as sock:
@@ -274,8 +274,8 @@ class Pipeline:
     """Every sink of one run: submit each step once, then close."""
 
     def __init__(self, scenario: Scenario, sinks: list[Sink], recording_id: str) -> None:
-        # Streams are made here, and files opened here, before any viewer thread starts: while
-        # a viewer is being spawned the SDK makes every new stream wait (measured: 6 s).
+        # Streams are made and files opened before any viewer thread starts: while a viewer is
+        # being spawned the SDK makes every new stream wait.
         self.sinks = sorted(sinks, key=lambda s: not s.is_file)
         self.workers: list[SinkWorker] = []
         streams = [new_stream(recording_id, file=s.is_file) for s in self.sinks]

@@ -8,13 +8,14 @@ robots in one batch; an agent process with its own robot only.
 
 from __future__ import annotations
 
+import functools
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
-from agents.mpc.kernels import generation_batch, rollout_batch
+from agents.mpc.kernels import KernelSearch, KernelSwarm, generation_batch, rollout_batch
 from agents.mpc.problem import StepProblem, finish_step
 from agents.mpc.solver import Exchange, StepTiming, shifted_plan
 from world.model.scenario import CcpsoConfig, Scenario
@@ -44,6 +45,38 @@ class Swarm:
     rollout: np.ndarray
     best_rollout: np.ndarray
     global_rollout: np.ndarray
+
+    @functools.cached_property
+    def kernel_arrays(self) -> tuple:
+        """The arrays the compiled generation updates in place (never rebound): a KernelSwarm
+        as a plain tuple."""
+        return tuple(
+            KernelSwarm(
+                self.position,
+                self.velocity,
+                self.rollout,
+                self.best_position,
+                self.best_rollout,
+                self.best_cost,
+                self.best_ok,
+                self.global_best,
+                self.global_rollout,
+                self.global_cost,
+                self.global_ok,
+            )
+        )
+
+
+def kernel_search(problem: StepProblem, config: CcpsoConfig) -> tuple:
+    """CCPSO's settings and the problem's box as the compiled generation takes them: a
+    KernelSearch as a plain tuple."""
+    lower, upper = problem.bounds
+    reach = config.velocity_clamp * (upper - lower)
+    return tuple(
+        KernelSearch(
+            config.repair, float(config.at_target_m), config.c1, config.c2, lower, upper, reach
+        )
+    )
 
 
 def init_swarm(problem: StepProblem, uniform: np.ndarray, warm_plan: np.ndarray | None) -> Swarm:
@@ -80,6 +113,7 @@ def run_generation(
     nbr_plans: np.ndarray,
     config: CcpsoConfig,
     random_pair: np.ndarray,
+    search: tuple | None = None,
 ) -> None:
     """One generation l of Algorithm 1 for a batch of robots; updates swarm in place.
 
@@ -87,45 +121,17 @@ def run_generation(
     ignored); random_pair: (B, 2, P, N, 2) uniform [0, 1), R1 and R2 of (9b).
     Repairs every particle (when on; it keeps its repaired position), evaluates it, updates
     personal and global bests, then moves the particles by (9) with the inertia weight (17).
+    search: kernel_search(problem, config), when the caller keeps it for the step.
     """
     inertia = config.w_max - (config.w_max - config.w_min) * swarm.generation / config.generations
-    lower, upper = problem.bounds
     generation_batch(
-        problem.state,
-        problem.nbr_state,
-        problem.nbr_weight,
-        problem.nbr_offset,
-        problem.ref_xy,
-        problem.ref_theta,
-        problem.mu,
-        problem.own_offset,
-        problem.gain,
-        problem.q,
-        problem.r,
-        problem.dt_s,
-        problem.omega_max_radps,
+        problem.kernel_arrays,
+        search or kernel_search(problem, config),
+        swarm.kernel_arrays,
         np.ascontiguousarray(nbr_plans, dtype=float),
         random_pair,
         inertia,
-        config.repair,
-        float(config.at_target_m),
         config.reevaluate_bests and swarm.generation > 0,
-        config.c1,
-        config.c2,
-        lower,
-        upper,
-        config.velocity_clamp * (upper - lower),
-        swarm.position,
-        swarm.velocity,
-        swarm.rollout,
-        swarm.best_position,
-        swarm.best_rollout,
-        swarm.best_cost,
-        swarm.best_ok,
-        swarm.global_best,
-        swarm.global_rollout,
-        swarm.global_cost,
-        swarm.global_ok,
     )
     swarm.generation += 1
 
@@ -157,6 +163,7 @@ class CcpsoSearch:
         self.history = np.full((len(rngs), self.config.generations), np.nan)
         # R1, R2 of (9b), drawn per generation
         self.pair = np.empty((len(rngs), 2, particles, steps, 2))
+        self.kernel_search = kernel_search(problem, self.config)
 
     @property
     def generations(self) -> int:
@@ -177,7 +184,9 @@ class CcpsoSearch:
                 break
             for row, rng in enumerate(rngs):
                 rng.random(out=pair[row])
-            run_generation(self.problem, swarm, self.nbr_plans, self.config, pair)
+            run_generation(
+                self.problem, swarm, self.nbr_plans, self.config, pair, self.kernel_search
+            )
             self.history[:, generation - 1] = swarm.global_cost
             self.nbr_plans = self.exchange(generation, swarm.global_best)
 

@@ -11,6 +11,7 @@ gives the same bits in the in-process batch and in its own agent process.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
@@ -240,64 +241,6 @@ def cost_batch(states, plans, desired, nbr_theta, nbr_weight, ref_theta, mu, gai
 
 
 @njit(cache=True)
-def repair_and_cost_batch(
-    states,
-    plans,
-    desired,
-    nbr_theta,
-    nbr_weight,
-    ref_theta,
-    mu,
-    gain,
-    q,
-    r,
-    dt,
-    omega_max,
-    at_target_m,
-    ok,
-    stages,
-    out,
-):
-    """repair_batch then cost_batch in one pass (targets = desired[:, -1]), the same numbers.
-
-    The repaired plan's rollout is redone only from the first omega the repair changed.
-    """
-    batch, particles, steps = plans.shape[0], plans.shape[1], plans.shape[2]
-    work = _scratch(steps)
-    x, y, theta, cos_theta, sin_theta = work[0], work[1], work[2], work[3], work[4]
-    for b in range(batch):
-        target = desired[b, steps]
-        for p in range(particles):
-            plan = plans[b, p]
-            rollout_plan(states[b], plan, dt, x, y, theta, cos_theta, sin_theta)
-            good, touched = _repair_one(
-                plan, target, dt, omega_max, at_target_m, x, y, cos_theta, sin_theta
-            )
-            ok[b, p] = good
-            stages[b, p] = touched
-            if touched > 0:
-                _rollout_tail(plan, dt, x, y, theta, cos_theta, sin_theta, steps - touched)
-            out[b, p] = _cost_one(
-                plan,
-                x,
-                y,
-                theta,
-                cos_theta,
-                sin_theta,
-                b,
-                desired,
-                nbr_theta,
-                nbr_weight,
-                ref_theta,
-                mu,
-                gain,
-                q,
-                r,
-                dt,
-            )
-
-
-@njit(cache=True)
 def pso_move(
     position,
     velocity,
@@ -402,60 +345,114 @@ def neighbourhood_batch(
             desired[b, m, 1] = desired[b, m, 1] / gain + own_offset[b, m, 1]
 
 
-@njit(cache=True, nogil=True)
-def generation_batch(
-    states,
-    nbr_state,
-    nbr_weight,
-    nbr_offset,
-    ref_xy,
-    ref_theta,
-    mu,
-    own_offset,
-    gain,
-    q,
-    r,
-    dt,
-    omega_max,
-    nbr_plans,
-    random_pair,
-    inertia,
-    repair,
-    at_target_m,
-    reevaluate,
-    c1,
-    c2,
-    lower,
-    upper,
-    reach,
-    position,
-    velocity,
-    rollout,
-    best_position,
-    best_rollout,
-    best_cost,
-    best_ok,
-    global_best,
-    global_rollout,
-    global_cost,
-    global_ok,
-):
-    """One CCPSO generation of a batch in one call (agents.ccpso.run_generation), the numbers of
-    neighbourhood_batch, repair_and_cost_batch (or cost_batch), cost_batch of the bests and
-    pso_move called one by one, without a return to the interpreter between them.
+class KernelProblem(NamedTuple):
+    """A step problem's arrays in the compiled kernel's order (agents.mpc.problem.StepProblem).
 
-    gain (B,) N_j + mu_j; nbr_plans (B, K, N, 2); random_pair (B, 2, P, N, 2); repair: repair
-    before costing; reevaluate: re-cost the personal and global bests against this
-    generation's neighbours. The bests' rollouts are kept with them (a best's plan and start
-    do not change within a step), so re-costing a best is the cost sum alone. The swarm arrays
-    are updated in place.
+    states (B, 3); nbr_state (B, K, 3); nbr_weight (B, K); nbr_offset (B, K, N + 1, 2);
+    ref_xy (B, N + 1, 2); ref_theta (B, N + 1); mu, gain (B,); own_offset (B, N + 1, 2);
+    q (3,), r (2,); dt, omega_max: floats.
     """
+
+    states: np.ndarray
+    nbr_state: np.ndarray
+    nbr_weight: np.ndarray
+    nbr_offset: np.ndarray
+    ref_xy: np.ndarray
+    ref_theta: np.ndarray
+    mu: np.ndarray
+    gain: np.ndarray
+    own_offset: np.ndarray
+    q: np.ndarray
+    r: np.ndarray
+    dt: float
+    omega_max: float
+
+
+class KernelSearch(NamedTuple):
+    """CCPSO's settings for a step: repair, at_target_m, c1, c2, and the box and velocity
+    clamp lower, upper, reach (2,) per input."""
+
+    repair: bool
+    at_target_m: float
+    c1: float
+    c2: float
+    lower: np.ndarray
+    upper: np.ndarray
+    reach: np.ndarray
+
+
+class KernelSwarm(NamedTuple):
+    """The swarm arrays the kernel updates in place (agents.mpc.ccpso.Swarm)."""
+
+    position: np.ndarray
+    velocity: np.ndarray
+    rollout: np.ndarray
+    best_position: np.ndarray
+    best_rollout: np.ndarray
+    best_cost: np.ndarray
+    best_ok: np.ndarray
+    global_best: np.ndarray
+    global_rollout: np.ndarray
+    global_cost: np.ndarray
+    global_ok: np.ndarray
+
+
+@njit(cache=True, nogil=True)
+def generation_batch(problem, search, swarm, nbr_plans, random_pair, inertia, reevaluate):
+    """One CCPSO generation of a batch in one call (agents.mpc.ccpso.run_generation): the
+    numbers of neighbourhood_batch, repair_batch, cost_batch (of the particles and of the
+    bests) and pso_move called one by one, without a return to the interpreter between them
+    (a repaired plan's rollout is redone only from the first omega the repair changed).
+
+    problem, search, swarm: plain tuples in the field order of KernelProblem, KernelSearch and
+    KernelSwarm (a named tuple costs the dispatcher twice as much to type, every call); the
+    swarm's arrays are updated in place. nbr_plans (B, K, N, 2); random_pair (B, 2, P, N, 2);
+    reevaluate: re-cost the personal and global bests against this generation's neighbours (a
+    best's rollout is kept with it, so that is the cost sum alone).
+    """
+    (
+        states,
+        nbr_state,
+        nbr_weight,
+        nbr_offset,
+        ref_xy,
+        ref_theta,
+        mu,
+        gain,
+        own_offset,
+        q,
+        r,
+        dt,
+        omega_max,
+    ) = problem
+    repair, at_target_m, c1, c2, lower, upper, reach = search
+    (
+        position,
+        velocity,
+        rollout,
+        best_position,
+        best_rollout,
+        best_cost,
+        best_ok,
+        global_best,
+        global_rollout,
+        global_cost,
+        global_ok,
+    ) = swarm
     batch, particles, steps = position.shape[0], position.shape[1], position.shape[2]
-    width = nbr_plans.shape[1]
     desired = np.empty((batch, steps + 1, 2))
-    nbr_theta = np.empty((batch, width, steps + 1))
+    nbr_theta = np.empty((batch, nbr_plans.shape[1], steps + 1))
     neighbourhood_batch(
-        nbr_state, nbr_plans, nbr_weight, nbr_offset, ref_xy, mu, own_offset, dt, desired, nbr_theta
+        nbr_state,
+        nbr_plans,
+        nbr_weight,
+        nbr_offset,
+        ref_xy,
+        mu,
+        own_offset,
+        dt,
+        desired,
+        nbr_theta,
     )
     terms = (desired, nbr_theta, nbr_weight, ref_theta, mu, gain, q, r, dt)
     ok = np.zeros((batch, particles), dtype=np.bool_)

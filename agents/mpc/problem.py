@@ -12,7 +12,11 @@ from functools import cached_property
 
 import numpy as np
 
-from agents.mpc.kernels import cost_batch, neighbourhood_batch, repair_and_cost_batch
+from agents.mpc.kernels import (
+    KernelProblem,
+    cost_batch,
+    neighbourhood_batch,
+)
 from world.model.errors import desired_points, heading_error, rotate_into_robot
 from world.model.scenario import Scenario
 from world.model.steps import StepResult
@@ -68,6 +72,28 @@ class StepProblem:
     def gain(self) -> np.ndarray:
         """(B,) N_j + mu_j, the weight of X_jd in (14)."""
         return self.nbr_weight.sum(axis=1) + self.mu
+
+    @cached_property
+    def kernel_arrays(self) -> tuple:
+        """The problem as the compiled generation takes it: a KernelProblem as a plain tuple
+        (built once per step)."""
+        return tuple(
+            KernelProblem(
+                self.state,
+                self.nbr_state,
+                self.nbr_weight,
+                self.nbr_offset,
+                self.ref_xy,
+                self.ref_theta,
+                self.mu,
+                self.gain,
+                self.own_offset,
+                self.q,
+                self.r,
+                self.dt_s,
+                self.omega_max_radps,
+            )
+        )
 
 
 def step_problem(
@@ -178,30 +204,6 @@ def plan_costs(problem: StepProblem, nbh: Neighbourhood, plans: np.ndarray) -> n
         problem.state, np.ascontiguousarray(plans, dtype=float), *_cost_terms(problem, nbh), out
     )
     return out
-
-
-def repair_and_cost(
-    problem: StepProblem, nbh: Neighbourhood, plans: np.ndarray, at_target_m: float
-) -> tuple[np.ndarray, np.ndarray]:
-    """Repair plans (B, P, N, 2) in place towards X_jd(t_k + T), then cost them (compiled).
-
-    Returns ok (B, P), whether each met the terminal constraint, and its cost J_j (B, P): the
-    numbers of agents.repair.repair_plans followed by plan_costs, in one pass.
-    """
-    ok = np.empty(plans.shape[:2], dtype=bool)
-    stages = np.empty(plans.shape[:2], dtype=np.int64)
-    cost = np.empty(plans.shape[:2])
-    repair_and_cost_batch(
-        problem.state,
-        plans,
-        *_cost_terms(problem, nbh),
-        problem.omega_max_radps,
-        float(at_target_m),
-        ok,
-        stages,
-        cost,
-    )
-    return ok, cost
 
 
 def plan_costs_numpy(problem: StepProblem, nbh: Neighbourhood, plans: np.ndarray) -> np.ndarray:
