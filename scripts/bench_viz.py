@@ -14,16 +14,14 @@ and samples the child's resident memory.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import os
 import resource
 import signal
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import fields, replace
 from pathlib import Path
 
@@ -32,11 +30,12 @@ import rerun_cli
 
 from agents.inprocess import run_inprocess
 from scripts.cli import check_duration
+from scripts.compare_records import differing_fields
 from scripts.distributed import free_port
 from viz.live import LoggerProcess
 from viz.options import VizOptions
-from viz.sinks import wait_listening
-from world.model.record import MACHINE_FIELDS, RunRecord
+from viz.sinks import windowless_viewer
+from world.model.record import RunRecord
 from world.model.scenario_file import default_scenario, with_overrides
 from world.model.steps import StepTelemetry
 from world.runtime.cli import fail
@@ -45,34 +44,10 @@ RERUN = Path(rerun_cli.__file__).with_name("rerun")
 VIEWER_START_S = 30.0
 
 
-@contextlib.contextmanager
-def windowless_viewer() -> Iterator[tuple[subprocess.Popen[bytes], str]]:
-    port = free_port()
-    proc = subprocess.Popen(
-        [str(RERUN), "--serve-grpc", "--port", str(port)],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-        start_new_session=True,
-    )
-    url = f"rerun+http://127.0.0.1:{port}/proxy"
-    try:
-        wait_listening(url, VIEWER_START_S)
-        yield proc, url
-    finally:
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait()
-
-
 def same_record(a: RunRecord, b: RunRecord) -> bool:
-    """Every field but the wall times equal, NaN equal to NaN."""
-    for f in fields(RunRecord):
-        if f.name in MACHINE_FIELDS:
-            continue
-        x, y = np.asarray(getattr(a, f.name)), np.asarray(getattr(b, f.name))
-        if not np.array_equal(x, y, equal_nan=x.dtype.kind == "f" and y.dtype.kind == "f"):
-            return False
-    return True
+    """Every field but the machine's equal, bit for bit (NaN included)."""
+    arrays = [{f.name: np.asarray(getattr(r, f.name)) for f in fields(RunRecord)} for r in (a, b)]
+    return not differing_fields(*arrays)
 
 
 def wall(duration_s: float, repeats: int) -> None:
@@ -120,9 +95,9 @@ def wall(duration_s: float, repeats: int) -> None:
     for i in range(repeats):
         timed("no rerun", None, None)
         timed("file", VizOptions(save=tmp / f"f{i}.rrd"), None)
-        with windowless_viewer() as (_, url):
+        with windowless_viewer(free_port(), VIEWER_START_S) as (_, url):
             timed("file + viewer", VizOptions(save=tmp / f"v{i}.rrd", connect_viewer=url), None)
-        with windowless_viewer() as (viewer, url):
+        with windowless_viewer(free_port(), VIEWER_START_S) as (viewer, url):
             options = VizOptions(save=tmp / f"k{i}.rrd", connect_viewer=url)
             timed("file + killed viewer", options, lambda v=viewer: os.killpg(v.pid, 9))
     base = statistics.median(times["no rerun"])
@@ -155,7 +130,7 @@ def memory(steps: int, rate_hz: float, stop_at: int) -> None:
     tmp = Path(tempfile.mkdtemp(prefix="ccmpc-bench-"))
     samples: list[float] = []
     start = time.perf_counter()
-    with windowless_viewer() as (viewer, url):
+    with windowless_viewer(free_port(), VIEWER_START_S) as (viewer, url):
         options = VizOptions(save=tmp / "long.rrd", connect_viewer=url)
         with LoggerProcess(scenario, options) as viz:
             for k in range(steps):

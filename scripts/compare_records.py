@@ -14,8 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-# The machine's fields (wall times, lateness, CPU shares) differ between two runs of one seed.
-MACHINE_FIELDS = frozenset({"compute_s", "tick_late_s", "input_slack_s", "cpu_stolen", "cpu_idle"})
+from world.model.record import MACHINE_FIELDS
 
 
 def load_arrays(path: Path) -> dict[str, np.ndarray]:

@@ -10,7 +10,7 @@ import pytest
 from helpers import assert_same_record, small_scenario
 
 from agents.inprocess import run_inprocess
-from agents.mpc.ccpso import init_swarm, run_generation
+from agents.mpc.ccpso import init_swarm, kernel_search, run_generation
 from agents.mpc.kernels import pso_move
 from agents.mpc.problem import (
     neighbourhood,
@@ -132,26 +132,12 @@ def test_one_call_generation_equals_the_kernels_one_by_one(repair: bool) -> None
             steps.global_cost[:] = plan_costs(problem, nbh, steps.global_best[:, None])[:, 0]
         inertia = config.w_max - (config.w_max - config.w_min) * generation / config.generations
         pso_move(
-            steps.position,
-            steps.velocity,
-            steps.rollout,  # placeholders: this path re-rolls every plan
+            steps.kernel_arrays,  # its rollouts are placeholders: this path re-rolls every plan
             cost,
             ok,
-            steps.best_position,
-            steps.best_rollout,
-            steps.best_cost,
-            steps.best_ok,
-            steps.global_best,
-            steps.global_rollout,
-            steps.global_cost,
-            steps.global_ok,
             pair,
             inertia,
-            config.c1,
-            config.c2,
-            lower,
-            upper,
-            config.velocity_clamp * (upper - lower),
+            kernel_search(problem, config),
         )
         for name in ("position", "velocity", "best_position", "best_cost", "best_ok"):
             np.testing.assert_array_equal(getattr(fused, name), getattr(steps, name), err_msg=name)

@@ -10,7 +10,6 @@ from __future__ import annotations
 import contextlib
 import os
 import signal
-import socket
 import subprocess
 import sys
 import textwrap
@@ -30,6 +29,7 @@ from viz.live import LoggerProcess
 from viz.options import VizOptions, VizOptionsError, logger_argv
 from viz.pipe import write_frame
 from viz.scene import step_scene
+from viz.sinks import windowless_viewer
 from viz.static_scene import about_markdown
 from world.model.record import RunRecord
 from world.model.scenario import Scenario
@@ -304,26 +304,8 @@ def fake_viewer() -> Iterator[tuple[subprocess.Popen[bytes], str]]:
     """A Rerun gRPC server without a window (what a viewer listens with), on a free port."""
     if not RERUN.exists():
         pytest.skip("no rerun command beside the interpreter")
-    port = free_port()
-    proc = subprocess.Popen(
-        [str(RERUN), "--serve-grpc", "--port", str(port)],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-        start_new_session=True,
-    )
-    try:
-        deadline = time.monotonic() + 20
-        while True:
-            with socket.socket() as sock:
-                if sock.connect_ex(("127.0.0.1", port)) == 0:
-                    break
-            assert time.monotonic() < deadline, "the fake viewer did not come up"
-            time.sleep(0.05)
-        yield proc, f"rerun+http://127.0.0.1:{port}/proxy"
-    finally:
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait()
+    with windowless_viewer(free_port(), 20.0) as viewer:
+        yield viewer
 
 
 def wait_until(condition: Callable[[], bool], timeout_s: float) -> None:

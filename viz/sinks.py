@@ -9,13 +9,15 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import os
 import queue
+import signal
 import socket
 import subprocess
 import threading
 import time
 import urllib.parse
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -160,6 +162,26 @@ def viewer_executable() -> str:
         return "rerun"
     binary = Path(rerun_cli.__file__).with_name("rerun")
     return str(binary) if binary.exists() else "rerun"
+
+
+@contextlib.contextmanager
+def windowless_viewer(port: int, timeout_s: float = 30.0) -> Iterator[tuple[subprocess.Popen, str]]:
+    """A Rerun gRPC server without a window (what a viewer listens with) on a loopback port,
+    in its own process group, killed on exit: (process, its URL) once it accepts connections."""
+    proc = subprocess.Popen(
+        [viewer_executable(), "--serve-grpc", "--port", str(port)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
+    url = f"rerun+http://127.0.0.1:{port}/proxy"
+    try:
+        wait_listening(url, timeout_s)
+        yield proc, url
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
 
 
 class ViewerUnreachableError(ConnectionError):

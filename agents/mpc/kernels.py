@@ -216,62 +216,38 @@ def cost_batch(states, plans, desired, nbr_theta, nbr_weight, ref_theta, mu, gai
     batch, particles, steps = plans.shape[0], plans.shape[1], plans.shape[2]
     work = _scratch(steps)
     x, y, theta, cos_theta, sin_theta = work[0], work[1], work[2], work[3], work[4]
+    terms = (desired, nbr_theta, nbr_weight, ref_theta, mu, gain, q, r, dt)
     for b in range(batch):
         for p in range(particles):
             plan = plans[b, p]
             rollout_plan(states[b], plan, dt, x, y, theta, cos_theta, sin_theta)
-            out[b, p] = _cost_one(
-                plan,
-                x,
-                y,
-                theta,
-                cos_theta,
-                sin_theta,
-                b,
-                desired,
-                nbr_theta,
-                nbr_weight,
-                ref_theta,
-                mu,
-                gain,
-                q,
-                r,
-                dt,
-            )
+            out[b, p] = _cost_one(plan, x, y, theta, cos_theta, sin_theta, b, *terms)
 
 
 @njit(cache=True)
-def pso_move(
-    position,
-    velocity,
-    rollout,
-    cost,
-    ok,
-    best_position,
-    best_rollout,
-    best_cost,
-    best_ok,
-    global_best,
-    global_rollout,
-    global_cost,
-    global_ok,
-    random_pair,
-    inertia,
-    c1,
-    c2,
-    lower,
-    upper,
-    reach,
-):
+def pso_move(swarm, cost, ok, random_pair, inertia, search):
     """Algorithm 1's best updates, then (9): personal bests, the global best, velocity, position.
 
-    position, velocity, best_position: (B, P, N, 2), updated in place (position holds the
-    evaluated particles on entry, rollout (B, P, 5, N + 1) their rollouts); cost, ok: (B, P) of
-    position; best_cost, best_ok: (B, P); global_best (B, N, 2), global_cost, global_ok (B,): in
-    place; best_rollout, global_rollout: the bests' rollouts, kept with them; random_pair
-    (B, 2, P, N, 2) R1, R2; lower, upper, reach: (2,) box and velocity clamp per input. The first
-    particle with the lowest personal best wins ties, as np.argmin would.
+    swarm: a KernelSwarm as a plain tuple, updated in place (position holds the evaluated
+    particles on entry, rollout (B, P, 5, N + 1) their rollouts; the bests keep theirs);
+    cost, ok: (B, P) of position; random_pair (B, 2, P, N, 2) R1, R2; search: a KernelSearch
+    as a plain tuple (c1, c2, and the box and velocity clamp per input). The first particle
+    with the lowest personal best wins ties, as np.argmin would.
     """
+    (
+        position,
+        velocity,
+        rollout,
+        best_position,
+        best_rollout,
+        best_cost,
+        best_ok,
+        global_best,
+        global_rollout,
+        global_cost,
+        global_ok,
+    ) = swarm
+    _, _, c1, c2, lower, upper, reach = search
     batch, particles, steps = position.shape[0], position.shape[1], position.shape[2]
     for b in range(batch):
         for p in range(particles):
@@ -425,19 +401,19 @@ def generation_batch(problem, search, swarm, nbr_plans, random_pair, inertia, re
         dt,
         omega_max,
     ) = problem
-    repair, at_target_m, c1, c2, lower, upper, reach = search
+    repair, at_target_m = search[0], search[1]
     (
         position,
-        velocity,
+        _velocity,
         rollout,
         best_position,
         best_rollout,
         best_cost,
-        best_ok,
+        _best_ok,
         global_best,
         global_rollout,
         global_cost,
-        global_ok,
+        _global_ok,
     ) = swarm
     batch, particles, steps = position.shape[0], position.shape[1], position.shape[2]
     desired = np.empty((batch, steps + 1, 2))
@@ -482,25 +458,4 @@ def generation_batch(problem, search, swarm, nbr_plans, random_pair, inertia, re
             global_cost[b] = _cost_one(
                 global_best[b], work[0], work[1], work[2], work[3], work[4], b, *terms
             )
-    pso_move(
-        position,
-        velocity,
-        rollout,
-        cost,
-        ok,
-        best_position,
-        best_rollout,
-        best_cost,
-        best_ok,
-        global_best,
-        global_rollout,
-        global_cost,
-        global_ok,
-        random_pair,
-        inertia,
-        c1,
-        c2,
-        lower,
-        upper,
-        reach,
-    )
+    pso_move(swarm, cost, ok, random_pair, inertia, search)

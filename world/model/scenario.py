@@ -258,11 +258,16 @@ def check_model(model: ModelConfig) -> None:
         raise ScenarioError(f'model.plant: must be "exact" or "euler", got {model.plant!r}')
 
 
+def check_count(value: int, key: str) -> None:
+    """A count of particles, generations or horizon steps: at least 1, at most MAX_COUNT."""
+    if value < 1:
+        raise ScenarioError(f"{key}: must be >= 1, got {value!r}")
+    if value > MAX_COUNT:
+        raise ScenarioError(f"{key}: at most {MAX_COUNT}, got {value!r}")
+
+
 def check_mpc(mpc: MpcConfig) -> None:
-    if mpc.horizon_steps < 1:
-        raise ScenarioError(f"mpc.horizon_steps: must be >= 1, got {mpc.horizon_steps!r}")
-    if mpc.horizon_steps > MAX_COUNT:
-        raise ScenarioError(f"mpc.horizon_steps: at most {MAX_COUNT}, got {mpc.horizon_steps!r}")
+    check_count(mpc.horizon_steps, "mpc.horizon_steps")
     if not all(q > 0 for q in mpc.q):
         raise ScenarioError(f"mpc.q: every weight must be > 0, got {list(mpc.q)!r}")
     if not all(r >= 0 for r in mpc.r):
@@ -272,14 +277,8 @@ def check_mpc(mpc: MpcConfig) -> None:
 
 
 def check_ccpso(c: CcpsoConfig) -> None:
-    if c.particles < 1:
-        raise ScenarioError(f"ccpso.particles: must be >= 1, got {c.particles!r}")
-    if c.particles > MAX_COUNT:
-        raise ScenarioError(f"ccpso.particles: at most {MAX_COUNT}, got {c.particles!r}")
-    if c.generations < 1:
-        raise ScenarioError(f"ccpso.generations: must be >= 1, got {c.generations!r}")
-    if c.generations > MAX_COUNT:
-        raise ScenarioError(f"ccpso.generations: at most {MAX_COUNT}, got {c.generations!r}")
+    check_count(c.particles, "ccpso.particles")
+    check_count(c.generations, "ccpso.generations")
     if c.w_min < 0 or c.w_max < 0:
         raise ScenarioError(f"ccpso.w_min, w_max: must be >= 0, got {c.w_min!r}, {c.w_max!r}")
     if c.w_min > c.w_max:
