@@ -41,12 +41,10 @@ from world.runtime.wire import Limits
 # SIGINT/SIGTERM to the launcher: every process gone within this, SIGKILL after it.
 STOP_GRACE_S = 4.5
 MAX_RESTARTS = 10
-# Startup: imports, loading the compiled kernels and a warm-up step cost each agent about
-# 1.3 CPU-s, so 50 agents need about 35 s on two idle cores and longer on busy ones.
+# Startup: imports, loading the compiled kernels and a warm-up step, per agent.
 STARTUP_TIMEOUT_S = 60.0
 # Peers link to every other peer (gossip): past this many agents, a run with no network
-# option meets at a router instead (measured: 30 peers start and stop cleanly; of 40 and 50,
-# some agents were not ready after 150 s, or did not stop within the grace).
+# option meets at a router instead (docs/decisions.md, "A router past 24 robots").
 PEER_MESH_MAX_ROBOTS = 24
 STARTUP_PER_ROBOT_S = 3.0
 # Before step 0 the world waits at most this long for the Rerun logger to subscribe.

@@ -484,8 +484,7 @@ class RunFailedError(RuntimeError):
 
 def run_tasks(tasks: list[Task], workers: int) -> list[TaskDone]:
     """Run the tasks in spawned worker processes, with a progress bar on stderr."""
-    # Parallelism is across processes: a BLAS thread pool per worker only fights for the cores
-    # (SLSQP's LAPACK calls ran 20x slower with it on two busy cores).
+    # Parallelism is across processes: a BLAS thread pool per worker only fights for the cores.
     for name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(name, "1")
     progress = ProgressBar(len(tasks), "runs")

@@ -20,12 +20,10 @@ from agents.mpc.solver import Exchange, StepTiming, StopEarly, shifted_plan
 from world.model.scenario import Scenario
 from world.model.steps import StepResult
 
-# A step's time is bounded by the iteration count; from the warm start SLSQP needs ~30 on the
-# paper's scenario, and 100 was never reached in a measured sample of 450 step problems.
+# A step's time is bounded by the iteration count (docs/decisions.md, "The SQP baseline").
 MAX_ITERATIONS = 100
-# SLSQP starts from an identity Hessian and its ftol is absolute; J_j is ~1e-4 near the
-# formation. Scaling J by 1e3 cut iterations to the optimum about 4x on that sample; 1e4 and
-# more let the equality constraint slip (the merit function's balance), so 1e3 it is.
+# SLSQP's ftol is absolute and J_j is ~1e-4 near the formation: scaled, it stops at the optimum
+# sooner; scaled further, the equality constraint slips.
 COST_SCALE = 1e3
 FTOL = 1e-9  # on COST_SCALE * J_j
 # |e_jy(t_k + T)| below this (metres, times the gain N_j + mu_j) counts as meeting the constraint.
@@ -125,9 +123,8 @@ class SqpSearch:
 def one_blas_thread() -> Iterator[None]:
     """Run SLSQP's LAPACK calls on one OpenBLAS thread, then restore the thread count.
 
-    Its matrices are 20 x 20: a BLAS thread pool only spins, and on two busy cores the paper
-    run's SQP steps took 10x the wall time and 20x the CPU time with it (measured). No-op where
-    no OpenBLAS is found in the process (another BLAS, or not Linux).
+    Its matrices are 20 x 20: a BLAS thread pool only spins and competes for the cores. No-op
+    where no OpenBLAS is found in the process (another BLAS, or not Linux).
     """
     controls = _openblas_thread_controls()
     before = [get() for get, _ in controls]

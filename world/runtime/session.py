@@ -124,11 +124,9 @@ def signals_kill() -> Iterator[None]:
             signal.signal(signum, handler)
 
 
-# Zenoh's runtimes (rx, tx, net, acc, app) all handed over to one worker thread, unless the
-# user set ZENOH_RUNTIME (an agent then has two Zenoh threads instead of ten). An agent's
-# rounds are a few small messages each; with one worker a message wakes one thread, not
-# several. Measured: 10 agents at 5 Hz complete 39-42 generations per step instead of 35-37
-# (`python -m scripts.bench_realtime`).
+# Zenoh's runtimes (rx, tx, net, acc, app) on one worker thread unless the user set
+# ZENOH_RUNTIME: a message wakes one thread, not several (docs/decisions.md, "One Zenoh
+# worker thread per agent").
 ONE_THREAD_RUNTIME = (
     "(rx: (handover: app), tx: (handover: app), net: (handover: app), "
     "acc: (handover: app), app: (worker_threads: 1))"
