@@ -164,11 +164,8 @@ def closing(session: zenoh.Session, log: logging.Logger) -> Iterator[zenoh.Sessi
 
 def freeze_heap() -> None:
     """Exempt everything alive now (modules, compiled kernels, the session) from the garbage
-    collector's full passes; call once, when start-up is done.
-
-    A full pass over an agent's heap (numba loaded) took 40-290 ms with 10 agents on two
-    cores, and agents that allocate alike run it at the same time: every robot then lost two
-    or three steps' generations (one step had none). Frozen, a full pass takes 0.1-0.2 ms."""
+    collector's full passes; call once, when start-up is done. Agents that allocate alike
+    would run a long pass in the same steps (docs/decisions.md, "A frozen start-up heap")."""
     gc.collect()
     gc.freeze()
 

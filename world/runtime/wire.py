@@ -134,7 +134,7 @@ class StateMessage:
     roster: (M,) bool, the robots the world waits for in step k (None: all of them); a robot
     outside it computes nothing for the step, and its neighbours do not wait for its bests.
     since_tick_s: in real time, how long after its tick the world published this state (the
-    states go out one by one: with 50 robots the last left 11-43 ms after the first); the
+    states go out one by one, the last well after the first with many robots); the
     robot's deadline counts from the tick, not from when its own state happened to arrive.
     Negative for step 0, whose states go out a lead-in before its tick (at most
     MAX_LEAD_IN_S).
