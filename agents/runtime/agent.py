@@ -27,7 +27,7 @@ from agents.mpc.solver import StepSolver, StepTiming, robot_rng, solve_step, sta
 from agents.runtime.clock import GenerationClock
 from agents.runtime.faults import FaultyPublisher
 from agents.runtime.mailbox import Mailbox, ResyncError
-from agents.runtime.options import agent_options
+from agents.runtime.options import AgentOptions, agent_options
 from world.model.plant import aged_plan
 from world.model.scenario import Scenario
 from world.model.steps import StepReport, StepResult, report_from_result
@@ -138,23 +138,8 @@ def _run(
     watch = session.liveliness().declare_subscriber(
         keys.presence(), inbox.on_presence, history=True
     )
-    while not presence.world:
-        event = inbox.get(stop, deadline)
-        if event is None:
-            raise RunFailedError(f"no world for run {keys.run_id!r} after {startup_timeout_s:g} s")
-        presence.update(event[1], event[2])
-    served = fetch_scenario(session, keys, drops, stop, deadline)
-    scenario = served.scenario
-    if not 0 <= robot < scenario.robot_count:
-        last = scenario.robot_count - 1
-        raise RobotIndexError(f"--robot: run {keys.run_id!r} has robots 0..{last}, got {robot}")
-    options = agent_options(
-        RunOptions.from_wire(served.options),
-        scenario,
-        world_grace_s=world_grace_s,
-        rejoin=served.running,
-    )
-
+    scenario, options = _join(session, keys, robot, inbox, presence, drops, stop, deadline)
+    options = dataclasses.replace(options, world_grace_s=world_grace_s)
     mailbox = Mailbox(
         robot=robot,
         scenario=scenario,
@@ -165,30 +150,10 @@ def _run(
         stop=stop,
         options=options,
     )
-    neighbors = scenario.neighbors[robot]
-    known = (robot, *neighbors)
-    subscribers = [
-        session.declare_subscriber(
-            keys.state(j),
-            (inbox.on_timed_sample if j == robot else inbox.on_sample)(("state", j)),
-        )
-        for j in known
-    ] + [session.declare_subscriber(keys.best(i), inbox.on_sample(("best", i))) for i in neighbors]
-    block = zenoh.CongestionControl.BLOCK
-    # Realtime rounds take bests up to max_lag generations old, so a best may wait for Zenoh's
-    # batching (up to transport/link/tx/queue/batching/time_limit, 1 ms) rather than wake the Zenoh
-    # thread for every put. Lockstep rounds wait for each best: there it is sent at once.
-    express = options.mode != "realtime"
-    best_pub = FaultyPublisher(
-        session.declare_publisher(keys.best(robot), congestion_control=block, express=express),
-        scenario,
-        robot,
-    )
-    report_pub = session.declare_publisher(
-        keys.report(robot), congestion_control=block, express=True
-    )
+    subscribers, best_pub, report_pub = _declare(session, keys, robot, scenario, inbox, options)
     alive = session.liveliness().declare_token(keys.alive_robot(robot))
     # A restarted robot's neighbours may be dead: it waits for them only briefly.
+    neighbors = scenario.neighbors[robot]
     until = time.perf_counter() + REJOIN_WAIT_S if options.rejoin else deadline
     done = mailbox.wait_for(lambda: all(i in presence.alive for i in neighbors), until)
     if not done and not options.rejoin:
@@ -207,6 +172,65 @@ def _run(
             entity.undeclare()
 
 
+def _join(
+    session: zenoh.Session,
+    keys: KeySpace,
+    robot: int,
+    inbox: Inbox,
+    presence: Presence,
+    drops: DropCounter,
+    stop: StopFlag,
+    deadline: float,
+) -> tuple[Scenario, AgentOptions]:
+    """Wait for the world's token, fetch the scenario and the run's options; check the index."""
+    while not presence.world:
+        event = inbox.get(stop, deadline)
+        if event is None:
+            raise RunFailedError(f"no world for run {keys.run_id!r} before the start-up timeout")
+        presence.update(event[1], event[2])
+    served = fetch_scenario(session, keys, drops, stop, deadline)
+    scenario = served.scenario
+    if not 0 <= robot < scenario.robot_count:
+        last = scenario.robot_count - 1
+        raise RobotIndexError(f"--robot: run {keys.run_id!r} has robots 0..{last}, got {robot}")
+    run = RunOptions.from_wire(served.options)
+    return scenario, agent_options(run, scenario, world_grace_s=0.0, rejoin=served.running)
+
+
+def _declare(
+    session: zenoh.Session,
+    keys: KeySpace,
+    robot: int,
+    scenario: Scenario,
+    inbox: Inbox,
+    options: AgentOptions,
+) -> tuple[list, FaultyPublisher, zenoh.Publisher]:
+    """Subscribe to its own and its neighbours' states and the neighbours' bests (nothing
+    else); declare its best and report publishers."""
+    neighbors = scenario.neighbors[robot]
+    subscribers = [
+        session.declare_subscriber(
+            keys.state(j),
+            (inbox.on_timed_sample if j == robot else inbox.on_sample)(("state", j)),
+        )
+        for j in (robot, *neighbors)
+    ] + [session.declare_subscriber(keys.best(i), inbox.on_sample(("best", i))) for i in neighbors]
+    block = zenoh.CongestionControl.BLOCK
+    # Realtime rounds take bests up to max_lag generations old, so a best may wait for Zenoh's
+    # 1 ms batching rather than wake the Zenoh thread for every put; lockstep rounds wait for
+    # each best, so there it is sent at once.
+    express = options.mode != "realtime"
+    best_pub = FaultyPublisher(
+        session.declare_publisher(keys.best(robot), congestion_control=block, express=express),
+        scenario,
+        robot,
+    )
+    report_pub = session.declare_publisher(
+        keys.report(robot), congestion_control=block, express=True
+    )
+    return subscribers, best_pub, report_pub
+
+
 def _steps(
     scenario: Scenario,
     robot: int,
@@ -216,14 +240,11 @@ def _steps(
 ) -> None:
     """Steps as the world's states come: the roster says whether to compute one; a state of a
     later step mid-step means the world went on without this robot (it joins the newest)."""
-    known = (robot, *scenario.neighbors[robot])
-    horizon = scenario.mpc.horizon_steps
-    previous = np.zeros((1, horizon, 2))
+    previous = np.zeros((1, scenario.mpc.horizon_steps, 2))
     previous_step = -1
     rngs = [robot_rng(scenario.run.seed, robot)]
     options = mailbox.options
     clock = GenerationClock() if options.mode == "realtime" else None
-    refine = clock is not None and options.refine
     while True:
         own = mailbox.begin_step()
         k = own.k
@@ -236,42 +257,72 @@ def _steps(
         if previous_step >= 0 and k - previous_step > 1:  # missed steps: the world ran the tail
             previous = aged_plan(previous, k - previous_step - 1)
         try:
-            states = mailbox.wait_states(known)
-            problem = step_problem(scenario, k, states, (robot,))
-
-            def publish(number: int, plan: np.ndarray, k: int = k) -> None:
-                best_pub.put(encode_best(k, number, robot, plan))
-
-            timing = StepTiming()
-            exchange = mailbox.exchange(publish)
-            stop_early = None
-            if clock is not None:
-                clock.begin(mailbox.deadline, tick=mailbox.deadline + options.margin_s)
-                exchange, stop_early = clock.timed(exchange), clock.stop_early
-            search = start_step(scenario, problem, previous, rngs, exchange, timing=timing)
-            search.run(stop_early)  # one search, which may go on after the report
-            result = search.result()
+            search, timing = _search(scenario, robot, k, mailbox, best_pub, previous, rngs, clock)
         except ResyncError:
             log.warning("step %d abandoned: the world is at a later step", k)
             continue
-        previous, previous_step = result.plan, k
-        # Met: the report leaves before the world's tick (the deadline is margin_s ahead of it).
-        met = mailbox.deadline is None or time.perf_counter() <= mailbox.deadline + options.margin_s
-        go_on = refine and not search.complete and clock.can_refine()
-        report = _report(
-            k, robot, result, timing, mailbox, best_pub, deadline_met=met, final=not go_on
-        )
-        report_pub.put(encode_report(report))
-        if clock is not None:
-            clock.reported()
-        if go_on:
-            refined = _refine(search, clock, mailbox)
-            if refined is not None:
-                report = _report(k, robot, refined, timing, mailbox, best_pub, deadline_met=met)
-                report_pub.put(encode_report(report))
-                if time.perf_counter() < clock.tick:  # else the world applies the first one
-                    previous = refined.plan
+        previous = _report_step(k, robot, search, timing, mailbox, best_pub, report_pub, clock)
+        previous_step = k
         mailbox.next_step()
+
+
+def _search(
+    scenario: Scenario,
+    robot: int,
+    k: int,
+    mailbox: Mailbox,
+    best_pub: FaultyPublisher,
+    previous: np.ndarray,
+    rngs: list[np.random.Generator],
+    clock: GenerationClock | None,
+) -> tuple[StepSolver, StepTiming]:
+    """Step k's search, run in rounds with the neighbours until done or (real time) the stop."""
+    states = mailbox.wait_states((robot, *scenario.neighbors[robot]))
+    problem = step_problem(scenario, k, states, (robot,))
+
+    def publish(number: int, plan: np.ndarray) -> None:
+        best_pub.put(encode_best(k, number, robot, plan))
+
+    timing = StepTiming()
+    exchange = mailbox.exchange(publish)
+    stop_early = None
+    if clock is not None:
+        clock.begin(mailbox.deadline, tick=mailbox.deadline + mailbox.options.margin_s)
+        exchange, stop_early = clock.timed(exchange), clock.stop_early
+    search = start_step(scenario, problem, previous, rngs, exchange, timing=timing)
+    search.run(stop_early)  # one search, which may go on after the report
+    return search, timing
+
+
+def _report_step(
+    k: int,
+    robot: int,
+    search: StepSolver,
+    timing: StepTiming,
+    mailbox: Mailbox,
+    best_pub: FaultyPublisher,
+    report_pub: zenoh.Publisher,
+    clock: GenerationClock | None,
+) -> np.ndarray:
+    """Send step k's report; in real time go on refining while the tick is ahead and send a
+    final one. The plan the next step opens from: the refined one if it was in time."""
+    result = search.result()
+    options = mailbox.options
+    # Met: the report leaves before the world's tick (the deadline is margin_s ahead of it).
+    met = mailbox.deadline is None or time.perf_counter() <= mailbox.deadline + options.margin_s
+    go_on = clock is not None and options.refine and not search.complete and clock.can_refine()
+    report = _report(k, robot, result, timing, mailbox, best_pub, deadline_met=met, final=not go_on)
+    report_pub.put(encode_report(report))
+    if clock is not None:
+        clock.reported()
+    if not go_on:
+        return result.plan
+    refined = _refine(search, clock, mailbox)
+    if refined is None:
+        return result.plan
+    report = _report(k, robot, refined, timing, mailbox, best_pub, deadline_met=met)
+    report_pub.put(encode_report(report))
+    return refined.plan if time.perf_counter() < clock.tick else result.plan
 
 
 def _refine(search: StepSolver, clock: GenerationClock, mailbox: Mailbox) -> StepResult | None:

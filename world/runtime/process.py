@@ -110,73 +110,85 @@ class World:
         )
 
     def run(self, session: zenoh.Session, *, startup_timeout_s: float) -> None:
-        keys, robots = self.keys, range(self.scenario.robot_count)
+        entities = self._declare(session)
         # Declarations first, the token last: whoever sees the token can use all of them.
-        subscribers = [
-            session.declare_subscriber(keys.report(j), self.inbox.on_timed_sample(j))
-            for j in robots
-        ]
-        served = self.options.to_wire()
-
-        def serve(query: zenoh.Query) -> None:  # an agent joining once steps began is a restart
-            reply = encode_scenario(self.scenario, keys.run_id, served, running=self.running)
-            query.reply(keys.scenario(), reply)
-
-        queryable = session.declare_queryable(keys.scenario(), serve)
-        presence = session.liveliness().declare_subscriber(
-            keys.presence(), self.inbox.on_presence, history=True
-        )
-        state_pubs = [
-            session.declare_publisher(
-                keys.state(j), congestion_control=zenoh.CongestionControl.BLOCK, express=True
-            )
-            for j in robots
-        ]
-        # Observers must never stall the run: telemetry is dropped for a slow one.
-        telemetry = session.declare_publisher(
-            keys.telemetry(), congestion_control=zenoh.CongestionControl.DROP
-        )
-        token = session.liveliness().declare_token(keys.alive_world())
+        token = session.liveliness().declare_token(self.keys.alive_world())
         try:
             self._wait_ready(startup_timeout_s)
             freeze_heap()
             self.running = True
-            dt_s = self.scenario.run.dt_s
             start = time.perf_counter()
-            t0 = start + self.lead_in_s  # step 0's tick
+            t0 = start + self.lead_in_s  # step 0's tick (realtime)
             for k in range(self.scenario.step_count):
-                deadline = tick = None
-                if self.mode == "realtime":
-                    tick = t0 + k * dt_s
-                    due = start if k == 0 else tick  # when the step's states go out
-                    self._idle_until(due, step=k)  # late reports of k - 1: counted, dropped
-                    self.loop.world_rows["tick_late_s"][k] = max(0.0, time.perf_counter() - due)
-                    deadline = tick + dt_s
-                self._step_begins(k)
-                self.roster = np.array([j in self.presence.ready for j in robots])
-                for j in robots:
-                    since_tick_s = None if tick is None else time.perf_counter() - tick
-                    state = encode_state(
-                        k, j, self.loop.states[k, j], self.roster, since_tick_s=since_tick_s
-                    )
-                    state_pubs[j].put(state)
-                self._collect(k, deadline)
-                self._apply(k, deadline)
-                telemetry.put(encode_telemetry(self.loop.telemetry(k)))
+                self._step(k, start, t0)
             final = self.scenario.step_count
             if self.mode == "realtime":  # the last step, too, lasts until its tick
-                self._idle_until(t0 + final * dt_s, step=final)
+                self._idle_until(t0 + final * self.scenario.run.dt_s, step=final)
             self._step_begins(final)
-            for j in robots:
-                state_pubs[j].put(encode_state(final, j, self.loop.states[final, j], self.roster))
+            self._publish_states(final, None)  # the agents' signal to leave
             self.running = False
             self._wait_leave()
         finally:
             if self._cpu_step == self.done - 1:  # stopped after applying a step: close it now
                 self._step_begins(self.done)
             token.undeclare()
-            for entity in (*subscribers, queryable, presence, *state_pubs, telemetry):
+            for entity in entities:
                 entity.undeclare()
+
+    def _declare(self, session: zenoh.Session) -> list:
+        """The world's subscribers (reports, presence), queryable and publishers."""
+        keys, robots = self.keys, range(self.scenario.robot_count)
+        served = self.options.to_wire()
+
+        def serve(query: zenoh.Query) -> None:  # an agent joining once steps began is a restart
+            reply = encode_scenario(self.scenario, keys.run_id, served, running=self.running)
+            query.reply(keys.scenario(), reply)
+
+        block = zenoh.CongestionControl.BLOCK
+        self._state_pubs = [
+            session.declare_publisher(keys.state(j), congestion_control=block, express=True)
+            for j in robots
+        ]
+        # Observers must never stall the run: telemetry is dropped for a slow one.
+        self._telemetry = session.declare_publisher(
+            keys.telemetry(), congestion_control=zenoh.CongestionControl.DROP
+        )
+        return [
+            *(
+                session.declare_subscriber(keys.report(j), self.inbox.on_timed_sample(j))
+                for j in robots
+            ),
+            session.declare_queryable(keys.scenario(), serve),
+            session.liveliness().declare_subscriber(
+                keys.presence(), self.inbox.on_presence, history=True
+            ),
+            *self._state_pubs,
+            self._telemetry,
+        ]
+
+    def _step(self, k: int, start: float, t0: float) -> None:
+        """Step k: its states out (in real time at its tick), its reports in, applied."""
+        deadline = tick = None
+        if self.mode == "realtime":
+            tick = t0 + k * self.scenario.run.dt_s
+            due = start if k == 0 else tick  # when the step's states go out
+            self._idle_until(due, step=k)  # late reports of k - 1: counted, dropped
+            self.loop.world_rows["tick_late_s"][k] = max(0.0, time.perf_counter() - due)
+            deadline = tick + self.scenario.run.dt_s
+        self._step_begins(k)
+        self.roster = np.array([j in self.presence.ready for j in range(self.scenario.robot_count)])
+        self._publish_states(k, tick)
+        self._collect(k, deadline)
+        self._apply(k, deadline)
+        self._telemetry.put(encode_telemetry(self.loop.telemetry(k)))
+
+    def _publish_states(self, k: int, tick: float | None) -> None:
+        for j, publisher in enumerate(self._state_pubs):
+            since_tick_s = None if tick is None else time.perf_counter() - tick
+            state = encode_state(
+                k, j, self.loop.states[k, j], self.roster, since_tick_s=since_tick_s
+            )
+            publisher.put(state)
 
     def _step_begins(self, k: int) -> None:
         """Step k begins (k = K: the run ends; or the run stopped after applying step k - 1):
