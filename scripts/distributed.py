@@ -201,44 +201,16 @@ def run_distributed(
         scenario_file = Path(tmp) / "scenario.json"
         scenario_file.write_text(scenario.to_json())
         common = ["--run-id", keys.run_id, "--prefix", keys.prefix]
-        timeout = ["--startup-timeout", f"{startup_timeout_s:g}"]
+        common += ["--startup-timeout", f"{startup_timeout_s:g}"]
         recording = viz is not None and viz.enabled
-        children.start(
-            "world",
-            "world",
-            [
-                *common,
-                *timeout,
-                "--scenario",
-                str(scenario_file),
-                "--out",
-                str(out),
-                *network.world,
-                *(world_options or []),
-                *(["--wait-viz", f"{VIZ_WAIT_S:g}"] if recording else []),
-            ],
-        )
+        world = [*common, "--scenario", str(scenario_file), "--out", str(out), *network.world]
+        world += [*(world_options or []), *(["--wait-viz", f"{VIZ_WAIT_S:g}"] if recording else [])]
+        children.start("world", "world", world)
         if recording:
-            # Not one of the run's must-succeed children: a logger that fails costs the
-            # recording, never the run.
-            logger = subprocess.Popen(
-                logger_argv(
-                    viz,
-                    run_id=keys.run_id,
-                    prefix=keys.prefix,
-                    network=network.agent,
-                    scenario_file=scenario_file,
-                ),
-                env=children.env,
-                stdin=subprocess.DEVNULL,
-                start_new_session=True,
-            )
+            logger = _start_logger(viz, keys, network, scenario_file, children.env)
         for j in range(scenario.robot_count):
-            children.start(
-                f"agent {j}",
-                "agents",
-                [*common, *timeout, "--robot", str(j), *network.agent, *(agent_options or [])],
-            )
+            agent = [*common, "--robot", str(j), *network.agent, *(agent_options or [])]
+            children.start(f"agent {j}", "agents", agent)
         supervisor = Supervisor(
             scenario, keys, children, stop, startup_timeout_s=startup_timeout_s, restart=restart
         )
@@ -248,6 +220,21 @@ def run_distributed(
             children.stop(STOP_GRACE_S)
             if logger is not None:
                 _finish_logger(logger, viz, stop)
+
+
+def _start_logger(
+    viz: VizOptions, keys: KeySpace, network: Network, scenario_file: Path, env: dict[str, str]
+) -> subprocess.Popen[bytes]:
+    """The Rerun logger: not one of the run's must-succeed children (a logger that fails costs
+    the recording, never the run)."""
+    argv = logger_argv(
+        viz,
+        run_id=keys.run_id,
+        prefix=keys.prefix,
+        network=network.agent,
+        scenario_file=scenario_file,
+    )
+    return subprocess.Popen(argv, env=env, stdin=subprocess.DEVNULL, start_new_session=True)
 
 
 def _finish_logger(logger: subprocess.Popen[bytes], viz: VizOptions | None, stop: StopFlag) -> None:
