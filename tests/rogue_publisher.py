@@ -22,18 +22,13 @@ import msgpack
 import numpy as np
 import zenoh
 
-from world.model.scenario import Scenario, scenario_from_json
+from world.model.scenario import Scenario
+from world.model.scenario_file import scenario_from_json
+from world.runtime.codec import SCHEMA_VERSION, pack_array
+from world.runtime.keys import KeySpace
 from world.runtime.session import Presence, session_config
-from world.runtime.wire import (
-    SCHEMA_VERSION,
-    KeySpace,
-    StepReport,
-    decode_telemetry,
-    encode_best,
-    encode_report,
-    encode_state,
-    pack_array,
-)
+from world.runtime.telemetry import decode_telemetry
+from world.runtime.wire import StepReport, encode_best, encode_report, encode_state
 
 HUGE = 40_000  # floats: far beyond every cap, small enough for a quick test
 

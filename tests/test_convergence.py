@@ -8,7 +8,7 @@ import pytest
 
 from agents.inprocess import run_inprocess
 from world.model.convergence import THRESHOLD, judge_run
-from world.model.scenario import default_scenario, with_overrides
+from world.model.scenario_file import default_scenario, with_overrides
 
 SEEDS = (0, 1, 2, 3, 4)
 

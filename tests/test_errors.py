@@ -8,7 +8,8 @@ import numpy as np
 
 from world.model.errors import error_norm, performance_index, robot_errors
 from world.model.record import evaluate_states
-from world.model.scenario import Scenario, default_scenario
+from world.model.scenario import Scenario
+from world.model.scenario_file import default_scenario
 
 
 def _on_formation(scenario: Scenario, t_s: float) -> np.ndarray:

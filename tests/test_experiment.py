@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import ROOT
 
 from scripts import experiment
 from world.model.convergence import (
@@ -22,9 +23,8 @@ from world.model.convergence import (
 )
 from world.model.errors import error_norm, performance_index, robot_errors
 from world.model.record import RunRecord
-from world.model.scenario import default_scenario
+from world.model.scenario_file import default_scenario
 
-ROOT = Path(__file__).resolve().parents[1]
 TINY = """\
 [run]
 duration_s = 10.0

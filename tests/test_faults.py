@@ -9,24 +9,13 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+from helpers import Processes, ScenarioFile, finish, group_gone
 
-from tests.test_distributed import finish, free_port, group_gone, start
 from world.model.convergence import THRESHOLD
 from world.model.record import RunRecord
 
-SCENARIO = """
-[run]
-seed = 3
-duration_s = 20.0
-[ccpso]
-particles = 12
-generations = 40
-[robots]
-initial = [[-0.5, -1.0, 0.0], [0.0, -1.0, 1.5707963267948966], [0.5, -1.0, 1.5707963267948966]]
-leaders = [0]
-[faults]
-drop_best_fraction = 0.2
-"""
+FAULTS = "[faults]\ndrop_best_fraction = 0.2\n"  # seeded
+
 # Converged, for this small swarm under 20 % drops: e(t) falls to THRESHOLD (0.05, the core
 # criterion) after the start, and over the last 5 s it averages at most CONVERGED_MEAN and never
 # exceeds BOUNDED. Without faults this 3-robot, 12-particle scenario hovers there between 0.018
@@ -38,20 +27,14 @@ CONVERGED_MEAN = 2 * THRESHOLD
 BOUNDED = 4 * THRESHOLD
 
 
-def test_twenty_percent_of_bests_dropped_the_run_completes_and_converges(tmp_path: Path) -> None:
-    toml = tmp_path / "faults.toml"
-    toml.write_text(SCENARIO)
-    out = tmp_path / "run.npz"
-    proc = start(
-        "-m",
-        "scripts.launch",
-        "--scenario",
-        str(toml),
-        "--out",
-        str(out),
-        "--listen",
-        f"tcp/127.0.0.1:{free_port()}",
+def test_twenty_percent_of_bests_dropped_the_run_completes_and_converges(
+    tmp_path: Path, scenario_file: ScenarioFile, processes: Processes
+) -> None:
+    toml = scenario_file(
+        duration_s=20.0, seed=3, particles=12, generations=40, tables=FAULTS, name="faults.toml"
     )
+    out = tmp_path / "run.npz"
+    proc = processes.launch("--scenario", str(toml), "--out", str(out))
     code, stdout, stderr = finish(proc, timeout_s=150)
     assert code == 0, stderr[-3000:]
     assert group_gone(proc.pid)  # no agent or world left behind
@@ -71,6 +54,6 @@ def test_twenty_percent_of_bests_dropped_the_run_completes_and_converges(tmp_pat
     assert "bests dropped" in stdout
 
 
-def test_fault_flags_are_validated() -> None:
-    code, _, stderr = finish(start("-m", "scripts.launch", "--drop-best", "1.5"), timeout_s=60)
+def test_fault_flags_are_validated(processes: Processes) -> None:
+    code, _, stderr = processes.run_launcher("--drop-best", "1.5", listen=False, timeout_s=60)
     assert code == 2 and "faults.drop_best_fraction: must be in [0, 1]" in stderr

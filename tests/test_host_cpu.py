@@ -11,7 +11,7 @@ import numpy as np
 from agents.inprocess import run_inprocess
 from scripts.summary import host_cpu_lines
 from world.model.record import RunRecord
-from world.model.scenario import default_scenario, with_overrides
+from world.model.scenario_file import default_scenario, with_overrides
 from world.runtime.host_cpu import (
     CpuTimes,
     cpu_shares,

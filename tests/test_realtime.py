@@ -33,7 +33,7 @@ from scripts.cli import find_child
 from viz import recording as rec
 from world.model.convergence import THRESHOLD
 from world.model.record import RunRecord
-from world.model.scenario import default_scenario
+from world.model.scenario_file import default_scenario
 from world.runtime.session import freeze_heap
 from world.runtime.wire import encode_best, encode_state
 

@@ -24,11 +24,12 @@ from agents.mpc.solver import robot_rng, solve_step
 from agents.runtime.clock import REFINE_MARGIN_S, GenerationClock
 from agents.runtime.options import AgentOptions
 from world.model.record import RunRecord
-from world.model.scenario import default_scenario
+from world.model.scenario_file import default_scenario
+from world.runtime.keys import KeySpace, new_run_id
 from world.runtime.options import RunOptions
 from world.runtime.process import World
 from world.runtime.session import StopFlag
-from world.runtime.wire import KeySpace, StepReport, encode_report, new_run_id
+from world.runtime.wire import StepReport, encode_report
 
 
 def search_of(scenario, robots):

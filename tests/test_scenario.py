@@ -2,22 +2,13 @@
 
 from __future__ import annotations
 
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
+from helpers import Processes
 
-from world.model.scenario import (
-    PAPER_SCENARIO_FILE,
-    Scenario,
-    ScenarioError,
-    default_scenario,
-    load_scenario,
-    scenario_from_json,
-)
-
-ROOT = Path(__file__).resolve().parents[1]
+from world.model.scenario import PAPER_SCENARIO_FILE, Scenario, ScenarioError
+from world.model.scenario_file import default_scenario, load_scenario, scenario_from_json
 
 
 def test_the_shipped_paper_file_is_the_default() -> None:
@@ -105,7 +96,9 @@ def test_broken_files_name_the_key_and_value(tmp_path: Path, text: str, message:
     assert str(path) in str(info.value)
 
 
-def test_launcher_exits_2_with_one_line_and_no_traceback(tmp_path: Path) -> None:
+def test_launcher_exits_2_with_one_line_and_no_traceback(
+    tmp_path: Path, processes: Processes
+) -> None:
     path = tmp_path / "bad.toml"
     path.write_text("[run]\ndt_s = 0\n")
     for args in (
@@ -114,14 +107,10 @@ def test_launcher_exits_2_with_one_line_and_no_traceback(tmp_path: Path) -> None
         ["--robots", "0"],
         ["--duration", "-3"],
     ):
-        done = subprocess.run(
-            [sys.executable, "-m", "scripts.launch", "--transport", "inproc", *args],
-            cwd=ROOT,
-            capture_output=True,
-            text=True,
-            timeout=60,
+        code, _, stderr = processes.run_launcher(
+            "--transport", "inproc", *args, listen=False, timeout_s=60
         )
-        assert done.returncode == 2, (args, done.stderr)
-        assert "Traceback" not in done.stderr
-        assert done.stderr.startswith("error: "), done.stderr
-        assert len(done.stderr.strip().splitlines()) == 1, done.stderr
+        assert code == 2, (args, stderr)
+        assert "Traceback" not in stderr
+        assert stderr.startswith("error: "), stderr
+        assert len(stderr.strip().splitlines()) == 1, stderr

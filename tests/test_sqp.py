@@ -22,7 +22,8 @@ from agents.mpc.sqp import (
     robot_problem,
 )
 from world.model.record import RunRecord
-from world.model.scenario import Scenario, default_scenario, scenario_from_dict
+from world.model.scenario import Scenario
+from world.model.scenario_file import default_scenario, scenario_from_dict
 
 
 def scenario_with(**tables: dict[str, object]) -> Scenario:

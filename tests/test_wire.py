@@ -11,7 +11,7 @@ import msgpack
 import numpy as np
 import pytest
 
-from world.model.scenario import scenario_from_dict
+from world.model.scenario_file import scenario_from_dict
 from world.model.steps import StepTelemetry
 from world.runtime.codec import SCHEMA_VERSION, DropCounter, StaleStepError, WireError, pack_array
 from world.runtime.keys import DEFAULT_PREFIX, KeySpace, check_run_id, new_run_id

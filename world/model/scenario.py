@@ -63,12 +63,8 @@ class CcpsoConfig:
     c2: float = 2.0
     repair: bool = True
     warm_start: bool = True
-    # |velocity| <= velocity_clamp * (box width) per dimension; the paper gives none.
     velocity_clamp: float = 0.1
-    # Re-evaluate personal and global bests against the neighbours' current bests each generation.
     reevaluate_bests: bool = True
-    # A plan whose terminal point is this close to X_jd counts as meeting e_jy = 0 (SPEC's
-    # degenerate case: there the heading towards X_jd is ill-defined).
     at_target_m: float = 0.01
 
 
@@ -85,6 +81,75 @@ class FaultConfig:
     drop_best_fraction: float = 0.0
     delay_best_fraction: float = 0.0
     delay_s: float = 0.0
+
+
+# The scenario file's tables that are config dataclasses (the others: robots, reference,
+# formation).
+CONFIG_TABLES: dict[str, type] = {
+    "run": RunConfig,
+    "model": ModelConfig,
+    "mpc": MpcConfig,
+    "ccpso": CcpsoConfig,
+    "faults": FaultConfig,
+}
+# What each key means and keeps to; docs/reference/scenario.md is generated from this table
+# and the dataclasses' defaults (python -m scripts.docs), and a test checks that every field
+# has a line here.
+KEY_DOCS: dict[str, str] = {
+    "run.seed": "seeds every robot's random stream; >= 0",
+    "run.duration_s": "simulated time; > 0, a whole number of steps of `dt_s`, at most "
+    "1,000,000 steps",
+    "run.dt_s": "control period (5 Hz); > 0",
+    "model.v_max_mps": "speed bound V_max (speeds in [0, V_max]); > 0",
+    "model.omega_max_radps": "turn-rate bound Omega_max; > 0",
+    "model.plant": 'the world\'s integration of the unicycle: `"exact"` (arcs) or `"euler"` (the '
+    "agents' prediction model)",
+    "mpc.horizon_steps": "N (T = N dt); 1 to 100,000",
+    "mpc.q": "Q weights of e_j = [e_x, e_y, e_theta]; each > 0",
+    "mpc.r": "R weights of the input [v, omega]; each >= 0 (the paper gives none)",
+    "mpc.optimizer": '`"ccpso"` (the paper\'s) or `"sqp"` (the SLSQP baseline)',
+    "ccpso.particles": "swarm size; 1 to 100,000",
+    "ccpso.generations": "L, generations per step; 1 to 100,000",
+    "ccpso.w_max": "inertia weight at the first generation (17); >= w_min",
+    "ccpso.w_min": "inertia weight at the last generation; >= 0",
+    "ccpso.c1": "cognitive acceleration coefficient (9); >= 0",
+    "ccpso.c2": "social acceleration coefficient (9); >= 0",
+    "ccpso.repair": "the repair (13)-(16) of every particle; `--no-repair` sets it false",
+    "ccpso.warm_start": "particle 0 is the shifted previous plan ([decisions](../decisions.md"
+    "#warm-start-on))",
+    "ccpso.velocity_clamp": "|particle velocity| <= this x box width per input; in (0, 1] (the "
+    "paper gives none; [decisions](../decisions.md#velocity-clamp-01-of-the-box-width))",
+    "ccpso.reevaluate_bests": "re-cost the personal and global bests against the neighbours' "
+    "current bests each generation ([decisions](../decisions.md#re-evaluating-stale-bests-on))",
+    "ccpso.at_target_m": "a terminal point this close to X_jd meets e_jy = 0 (there the heading "
+    "towards X_jd is ill-defined); >= 0 ([decisions](../decisions.md#at-target-tolerance-1-cm))",
+    "faults.drop_best_fraction": "seeded fraction of best messages dropped; in [0, 1]",
+    "faults.delay_best_fraction": "seeded fraction of best messages delayed; in [0, 1]",
+    "faults.delay_s": "their delay; >= 0",
+    "robots.initial": "[[x, y, theta], ...], one row per robot (M >= 1)",
+    "robots.leaders": "0-based robots with mu = 1 (they see the reference); at least one, no "
+    "repeats",
+    "robots.neighbors": '`"ring"`, `"complete"` or one 0-based adjacency list per robot (no '
+    "self-loops); every robot a leader or reaching one",
+    "reference.kind": '`"waypoints"` or `"circle"`',
+    "reference.points": "waypoints: [[t_s, x_m, y_m], ...], at least 2, times strictly "
+    "increasing; piecewise linear in time",
+    "reference.center, radius_m, omega_radps, phase_rad": "circle: centre, radius > 0, "
+    "angular speed != 0, phase",
+    "[[formation]] start_s, offsets": "one table per pattern, the first at 0 s, starts "
+    "strictly increasing; one [px, py] per robot, summing to zero",
+}
+# The defaults of the keys outside the config dataclasses, in words.
+OTHER_KEY_DEFAULTS: dict[str, str] = {
+    "robots.initial": "the paper's five poses",
+    "robots.leaders": "[1, 4] for 5 robots, else [0]",
+    "robots.neighbors": '`"ring"`',
+    "reference.kind": '`"waypoints"`',
+    "reference.points": "[[0, 0, 0], [50, 5, 0], [100, 5, 5]]",
+    "reference.center, radius_m, omega_radps, phase_rad": "[0, 0], 2.0, 0.05, 0.0",
+    "[[formation]] start_s, offsets": "the paper's pentagon at 0 s, a column at 50 s (5 "
+    "robots); a regular polygon otherwise",
+}
 
 
 PAPER_INITIAL = (

@@ -19,15 +19,11 @@ import numpy as np
 
 from world.model.reference import CircleReference, Reference, WaypointReference
 from world.model.scenario import (
+    CONFIG_TABLES,
     PAPER_FORMATION,
     PAPER_INITIAL,
     PAPER_REFERENCE,
-    CcpsoConfig,
-    FaultConfig,
     FormationPhase,
-    ModelConfig,
-    MpcConfig,
-    RunConfig,
     Scenario,
     ScenarioError,
     check_ccpso,
@@ -75,11 +71,11 @@ def scenario_from_dict(data: Mapping[str, Any]) -> Scenario:
     if not isinstance(data, Mapping):
         raise ScenarioError(f"a scenario must be a table of tables, got {type(data).__name__}")
     _no_unknown(data, _TABLES, "")
-    run = _dataclass_from(RunConfig, _table(data, "run"), "run")
-    model = _dataclass_from(ModelConfig, _table(data, "model"), "model")
-    mpc = _dataclass_from(MpcConfig, _table(data, "mpc"), "mpc")
-    ccpso = _dataclass_from(CcpsoConfig, _table(data, "ccpso"), "ccpso")
-    faults = _dataclass_from(FaultConfig, _table(data, "faults"), "faults")
+    configs = {
+        name: _dataclass_from(cls, _table(data, name), name) for name, cls in CONFIG_TABLES.items()
+    }
+    run, model, mpc = configs["run"], configs["model"], configs["mpc"]
+    ccpso, faults = configs["ccpso"], configs["faults"]
     check_run(run)
     check_model(model)
     check_mpc(mpc)
