@@ -57,49 +57,130 @@ class StepField:
 
 NAN = float("nan")
 
-# fmt: off
 ROBOT_STEP_FIELDS: tuple[StepField, ...] = (
-    StepField("repaired", "|b1", False, SOLVER, "the plan passed the repair"),
-    StepField("generations", "<i8", 0, SOLVER, "generations run (SQP: its iterations)",
-              high="generations"),
-    StepField("terminal_residual", "<f8", 0.0, SOLVER,
-              "|e_jy(t_k + T)| of the plan against the neighbours' final bests"),
-    StepField("opening_residual", "<f8", 0.0, SOLVER,
-              "the same for the opening plan (the shifted previous plan, unrepaired)"),
-    StepField("cost", "<f8", 0.0, SOLVER, "the plan's cost J_j (5)", live=False,
-              allow_inf=True),
-    StepField("cost_history", "<f8", NAN, SOLVER,
-              "global-best cost after each generation (NaN past the last one run)",
-              shape=("L",)),
-    StepField("compute_s", "<f8", 0.0, AGENT,
-              "wall time of the robot's optimisation (a refined plan's: to its end)",
-              machine=True),
-    StepField("deadline_met", "|b1", True, AGENT, "the report left before the world's tick"),
-    StepField("stale_bests", "<i8", 0, AGENT,
-              "neighbour bests used older than a round asked for"),
-    StepField("input_missing", "|b1", False, WORLD,
-              "no report in time: the world applied the plan's tail (or a stop)"),
-    StepField("refined", "|b1", False, WORLD,
-              "the applied plan is a realtime agent's refinement, which replaced its first"),
-    StepField("refinement_late", "|b1", False, WORLD,
-              "the agent's refinement came after the tick: its first report was applied",
-              live=False),
-    StepField("input_slack_s", "<f8", NAN, WORLD,
-              "how long before the deadline the (first) report reached the world (realtime)",
-              machine=True, live=False),
+    StepField(
+        "repaired",
+        "|b1",
+        False,
+        SOLVER,
+        "the final plan met the terminal constraint e_jy(t_k + T) = 0 after repair",
+    ),
+    StepField(
+        "generations", "<i8", 0, SOLVER, "generations run (SQP: its iterations)", high="generations"
+    ),
+    StepField(
+        "terminal_residual",
+        "<f8",
+        0.0,
+        SOLVER,
+        "|e_jy(t_k + T)| of the plan against the neighbours' final plans",
+    ),
+    StepField(
+        "opening_residual",
+        "<f8",
+        0.0,
+        SOLVER,
+        "the same for the unrepaired opening plan (the shifted previous plan)",
+    ),
+    StepField("cost", "<f8", 0.0, SOLVER, "the plan's cost J_j (5)", live=False, allow_inf=True),
+    StepField(
+        "cost_history",
+        "<f8",
+        NAN,
+        SOLVER,
+        "global-best cost after each generation (NaN past the last one run)",
+        shape=("L",),
+    ),
+    StepField(
+        "compute_s",
+        "<f8",
+        0.0,
+        AGENT,
+        "wall time of the robot's optimisation (a refined plan's: from the step's start to the "
+        "refinement's end)",
+        machine=True,
+    ),
+    StepField(
+        "deadline_met",
+        "|b1",
+        True,
+        AGENT,
+        "real time: the report left before the world's tick (always in lockstep)",
+    ),
+    StepField(
+        "stale_bests",
+        "<i8",
+        0,
+        AGENT,
+        "neighbour bests used older than a round asked for (lockstep: its own number; real "
+        "time: more than --max-lag behind; a refinement's rounds, which never wait, included)",
+    ),
+    StepField(
+        "input_missing",
+        "|b1",
+        False,
+        WORLD,
+        "no report in time: the world applied the plan's tail (or a stop)",
+    ),
+    StepField(
+        "refined",
+        "|b1",
+        False,
+        WORLD,
+        "real time: the applied plan is the agent's refinement, a final report in by the tick "
+        "with more generations than its first",
+    ),
+    StepField(
+        "refinement_late",
+        "|b1",
+        False,
+        WORLD,
+        "real time: the agent's refinement came after the tick, so its first report was applied",
+        live=False,
+    ),
+    StepField(
+        "input_slack_s",
+        "<f8",
+        NAN,
+        WORLD,
+        "real time: how long before the deadline (the next tick) the report reached the "
+        "world, the first one if it was refined (NaN in lockstep or not in time)",
+        machine=True,
+        live=False,
+    ),
 )
 # The world's own per-step fields, (K,): how each step went on the machine.
 WORLD_STEP_FIELDS: tuple[StepField, ...] = (
-    StepField("tick_late_s", "<f8", 0.0, WORLD,
-              "how late the world published the step's states against its schedule (realtime)",
-              machine=True, live=False),
-    StepField("cpu_stolen", "<f8", NAN, WORLD,
-              "share of the machine's CPU time (all cores, /proc/stat) the hypervisor took",
-              machine=True, live=False),
-    StepField("cpu_idle", "<f8", NAN, WORLD, "share of the machine's CPU time nothing used",
-              machine=True, live=False),
+    StepField(
+        "tick_late_s",
+        "<f8",
+        0.0,
+        WORLD,
+        "real time: how late the world published the step's states against its schedule "
+        "(0 in lockstep)",
+        machine=True,
+        live=False,
+    ),
+    StepField(
+        "cpu_stolen",
+        "<f8",
+        NAN,
+        WORLD,
+        "the share of the machine's CPU time (all cores, Linux /proc/stat) the hypervisor "
+        "took during the step (NaN in-process or off Linux)",
+        machine=True,
+        live=False,
+    ),
+    StepField(
+        "cpu_idle",
+        "<f8",
+        NAN,
+        WORLD,
+        "the share of the machine's CPU time nothing used during the step",
+        machine=True,
+        live=False,
+    ),
 )
-# fmt: on
 FIELDS_BY_NAME = {f.name: f for f in ROBOT_STEP_FIELDS}
 REPORTED_FIELDS = tuple(f for f in ROBOT_STEP_FIELDS if f.reported)
 SOLVER_FIELDS = tuple(f for f in ROBOT_STEP_FIELDS if f.source == SOLVER)
