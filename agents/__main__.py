@@ -9,6 +9,7 @@ from world.runtime.cli import (
     EXIT_BAD_INPUT,
     add_session_arguments,
     add_startup_timeout_argument,
+    add_version_argument,
     check_startup_timeout,
     config_from_args,
     setup_logging,
@@ -28,6 +29,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--run-id", required=True, help="the run's id (its key space)")
     parser.add_argument("--robot", type=int, required=True, help="this robot's index (0-based)")
     add_startup_timeout_argument(parser)
+    add_version_argument(parser)
     add_session_arguments(parser, listen_default=None, peer_default=DEFAULT_ENDPOINT)
     return parser
 

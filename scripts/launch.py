@@ -36,6 +36,7 @@ from world.runtime.cli import (
     EXIT_OK,
     EXIT_STOPPED,
     add_startup_timeout_argument,
+    add_version_argument,
     check_lease,
     check_startup_timeout,
     fail,
@@ -51,6 +52,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Run the CCPSO-MPC formation controller on a scenario and write its record.",
     )
     add_scenario_arguments(parser)
+    add_version_argument(parser)
     parser.add_argument(
         "--transport",
         choices=("zenoh", "inproc"),

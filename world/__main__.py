@@ -15,6 +15,7 @@ from world.model.scenario_file import (
 from world.runtime.cli import (
     add_session_arguments,
     add_startup_timeout_argument,
+    add_version_argument,
     check_startup_timeout,
     config_from_args,
     fail,
@@ -52,6 +53,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     add_startup_timeout_argument(parser, what="the agents")
     add_run_option_arguments(parser)
+    add_version_argument(parser)
     parser.add_argument(
         "--wait-viz",
         type=float,

@@ -7,6 +7,7 @@ once, with its default and its check; a bad value is one line naming it and exit
 from __future__ import annotations
 
 import argparse
+import importlib.metadata
 import logging
 import math
 import sys
@@ -34,6 +35,14 @@ def fail(message: str) -> NoReturn:
     """Print one line naming the problem and exit with code 2 (never a traceback)."""
     print(f"error: {message}", file=sys.stderr)
     raise SystemExit(EXIT_BAD_INPUT)
+
+
+def add_version_argument(parser: argparse.ArgumentParser) -> None:
+    try:
+        version = importlib.metadata.version("ccmpc")
+    except importlib.metadata.PackageNotFoundError:
+        version = "unknown (not installed)"
+    parser.add_argument("--version", action="version", version=f"ccmpc {version}")
 
 
 def setup_logging(name: str) -> logging.Logger:
