@@ -195,9 +195,15 @@ def run_local(scenario: Scenario, out: Path, viz: VizOptions | None = None) -> i
             return EXIT_STOPPED
         wall_s = time.perf_counter() - start
         progress.close()
-    record.save(out)
-    print(summary(scenario, record, wall_s, mode="inproc"))
-    print("\n".join(files_lines(out, viz.save if viz is not None else None)))
+        # The record and the summary first: a logger serving the web viewer serves on until
+        # Ctrl-C, and nothing waits for it.
+        record.save(out)
+        print(summary(scenario, record, wall_s, mode="inproc"))
+        print(files_lines(out)[0], flush=True)
+        if logger is not None and logger.serve_web:
+            print("serving the web viewer until Ctrl-C", file=sys.stderr)
+    if viz is not None and viz.save is not None:
+        print(files_lines(out, viz.save)[1])
     return EXIT_OK
 
 

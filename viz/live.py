@@ -51,6 +51,7 @@ class LoggerProcess:
         max_pending_steps: int = MAX_PENDING_STEPS,
     ) -> None:
         self.scenario = scenario
+        self.serve_web = options.serve_web
         self.dropped = 0
         self._queue: queue.Queue[object] = queue.Queue(maxsize=max_pending_steps)
         env = child_environment()
@@ -80,7 +81,8 @@ class LoggerProcess:
     def close(self, timeout_s: float = 60.0) -> int | None:
         """End the pipe and wait for the child to close its sinks; its exit code (None: killed).
 
-        A child serving the web viewer keeps serving until Ctrl-C (or SIGTERM) after the run.
+        A child serving the web viewer keeps serving until Ctrl-C (or SIGTERM) after the run:
+        it is waited for without a timeout, and Ctrl-C here ends it.
         """
         with contextlib.suppress(queue.Full):
             self._queue.put(_END, timeout=1.0)
@@ -89,7 +91,7 @@ class LoggerProcess:
             with contextlib.suppress(OSError):
                 self.process.stdin.close()
         try:
-            return self.process.wait(timeout=timeout_s)
+            return self.process.wait(timeout=None if self.serve_web else timeout_s)
         except subprocess.TimeoutExpired:
             log.warning("the viz logger did not finish in %g s; stopping it", timeout_s)
         except KeyboardInterrupt:
