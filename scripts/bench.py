@@ -82,7 +82,7 @@ def inprocess_run(scenario: Scenario) -> dict[str, float]:
     }
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m scripts.bench", description=__doc__)
     parser.add_argument(
         "--quick", action="store_true", help="a 20 s scenario instead of the paper's 100 s"
@@ -93,7 +93,11 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="the realtime benchmark (python -m scripts.bench_realtime with its defaults)",
     )
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
     if args.realtime:
         from scripts import bench_realtime
 

@@ -121,7 +121,7 @@ def bench_distributed(duration_s: float = 100.0) -> dict[str, float]:
     }
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m scripts.bench_distributed", description=__doc__
     )
@@ -129,7 +129,11 @@ def main(argv: list[str] | None = None) -> int:
         "--duration", type=float, default=100.0, help="simulated seconds (default: %(default)s)"
     )
     parser.add_argument("--json", action="store_true", help="print one JSON object")
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
     check_duration(args.duration)
     results = bench_distributed(args.duration)
     if args.json:

@@ -173,7 +173,7 @@ def check_arguments(args: argparse.Namespace) -> None:
         fail(str(exc).replace("endpoint:", "--router:", 1))
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m scripts.bench_realtime", description=__doc__)
     parser.add_argument("--duration", type=float, default=6.0, help="simulated s per run")
     parser.add_argument("--counts", type=int, nargs="*", default=[10, 20, 50])
@@ -188,7 +188,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--no-refine", action="store_true", help="agents end each step at their report"
     )
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
     check_arguments(args)
     if args.lease is not None:
         print(json.dumps(frozen_agent(args.lease, args.timeout)), flush=True)

@@ -153,7 +153,7 @@ def memory(steps: int, rate_hz: float, stop_at: int) -> None:
     )
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m scripts.bench_viz", description=__doc__)
     sub = parser.add_subparsers(dest="what", required=True)
     w = sub.add_parser("wall")
@@ -163,7 +163,11 @@ def main(argv: list[str] | None = None) -> int:
     m.add_argument("--steps", type=int, default=10_000)
     m.add_argument("--rate", type=float, default=200.0, help="steps per second fed")
     m.add_argument("--stop-viewer-at", type=int, default=1500, help="SIGSTOP the viewer here")
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
     if args.what == "wall":
         check_duration(args.duration)
         if args.repeats < 1:

@@ -40,11 +40,15 @@ def differing_fields(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> list
     ]
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m scripts.compare_records", description=__doc__)
     parser.add_argument("first", type=Path)
     parser.add_argument("second", type=Path)
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
     try:
         first, second = load_arrays(args.first), load_arrays(args.second)
     except ValueError as exc:

@@ -1,17 +1,27 @@
-"""The reference pages generated from the code's own tables, and the check that they match.
+"""The docs check: reference pages generated from the code's tables, and the docs' commands.
 
 `python -m scripts.docs` rewrites the generated part of docs/reference/scenario.md (from the
 scenario's config dataclasses and KEY_DOCS) and docs/reference/record.md (from the record's
 core fields and the robot-step tables); `--check` changes nothing and exits 1, naming the
-pages, when a page differs from what the code gives (a test runs it).
+pages, when a page differs from what the code gives. `--commands` parses every `python -m`
+command of README.md and docs/ with its module's own parser (a flag that no longer exists
+fails), and `--run` also runs the short ones: each launch of the README and docs/running.md
+in one process or over loopback, cut to a fraction of a second (tests run both).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
+import importlib
+import io
 import math
+import re
+import shlex
+import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 from world.model.record import field_reference
@@ -74,10 +84,168 @@ def stale_pages() -> list[Path]:
     return [path for path, make in PAGES.items() if rendered(path, make()) != path.read_text()]
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m scripts.docs", description=__doc__)
     parser.add_argument("--check", action="store_true", help="change nothing; exit 1 if stale")
-    args = parser.parse_args(argv)
+    parser.add_argument(
+        "--commands",
+        action="store_true",
+        help="parse every command of the docs (exit 1 if any fails)",
+    )
+    parser.add_argument("--run", action="store_true", help="with --commands: run the short ones")
+    return parser
+
+
+# Modules whose commands the docs give; each has build_parser().
+PARSERS = {
+    "scripts.launch": "scripts.launch",
+    "scripts.experiment": "scripts.experiment",
+    "scripts.bench": "scripts.bench",
+    "scripts.bench_distributed": "scripts.bench_distributed",
+    "scripts.bench_realtime": "scripts.bench_realtime",
+    "scripts.bench_viz": "scripts.bench_viz",
+    "scripts.screenshot": "scripts.screenshot",
+    "scripts.docs": "scripts.docs",
+    "scripts.compare_records": "scripts.compare_records",
+    "world": "world.__main__",
+    "world.router": "world.router",
+    "agents": "agents.__main__",
+    "viz": "viz.__main__",
+}
+NOT_OURS = {"venv", "pip", "pytest"}  # commands of other tools the docs show
+# Placeholders the docs write, and a value of the right type for each.
+PLACEHOLDERS = {
+    "N": "3",
+    "D": "1",
+    "ID": "r1",
+    "FILE": "world/scenarios/paper.toml",
+    "tcp/HOST_A:7447": "tcp/127.0.0.1:7447",
+    "tcp/HOST:PORT": "tcp/127.0.0.1:7447",
+}
+RUN_PAGES = ("README.md", "docs/running.md")
+SHORT_S = "0.4"
+
+
+@dataclasses.dataclass(frozen=True)
+class Command:
+    page: str
+    module: str
+    args: tuple[str, ...]
+
+    def __str__(self) -> str:
+        return f"{self.page}: python -m {self.module} {shlex.join(self.args)}".rstrip()
+
+
+def doc_commands() -> list[Command]:
+    """Every distinct `python -m MODULE ARGS` of README.md and docs/ (code blocks and inline
+    code), prompts, comments and placeholders resolved."""
+    found: dict[tuple[str, tuple[str, ...]], Command] = {}
+    pages = [ROOT / "README.md", *sorted((ROOT / "docs").rglob("*.md"))]
+    for path in pages:
+        text = path.read_text()
+        snippets = [
+            b
+            for lang, b in re.findall(r"```(\w*)\n(.*?)```", text, re.S)
+            if lang not in ("python", "toml", "json")
+        ]
+        snippets += re.findall(r"`([^`\n]*python3? -m [^`\n]+)`", text)
+        for snippet in snippets:
+            for line in snippet.splitlines():
+                for command in _commands_in(line):
+                    key = (command[0], tuple(command[1:]))
+                    page = str(path.relative_to(ROOT))
+                    found.setdefault(key, Command(page, command[0], tuple(command[1:])))
+    return list(found.values())
+
+
+def _commands_in(line: str) -> list[list[str]]:
+    line = re.sub(r"^\S+\$ ", "", line.strip())  # a host prompt
+    line = line.split(" #", 1)[0]
+    out = []
+    for part in re.split(r"&&|;|\|", line):
+        try:
+            words = shlex.split(part)
+        except ValueError:
+            continue
+        for i, word in enumerate(words[:-2]):
+            if word.endswith(("python", "python3")) and words[i + 1] == "-m":
+                module, args = words[i + 2], words[i + 3 :]
+                if module in NOT_OURS or module not in PARSERS:
+                    continue
+                args = [PLACEHOLDERS.get(a, a) for a in args if a != "..."]
+                if args:  # a bare `python -m world` names the program, it is no command
+                    out.append([module, *args])
+    return out
+
+
+def parse_errors(commands: list[Command]) -> list[str]:
+    """The commands whose module's parser refuses their flags, with its message."""
+    errors = []
+    for command in commands:
+        parser = importlib.import_module(PARSERS[command.module]).build_parser()
+        stderr = io.StringIO()
+        with contextlib.redirect_stderr(stderr), contextlib.redirect_stdout(io.StringIO()):
+            try:
+                parser.parse_args(list(command.args))
+            except SystemExit as exc:
+                if exc.code not in (0, None):
+                    errors.append(f"{command}: {stderr.getvalue().strip().splitlines()[-1]}")
+    return errors
+
+
+def short_runs(commands: list[Command]) -> list[Command]:
+    """The launches of RUN_PAGES that run here as they are: no file, host or viewer needed."""
+    skip = {"--scenario", "--connect", "--router", "--viewer", "--serve-web", "--connect-viewer"}
+    return [
+        c
+        for c in commands
+        if c.module == "scripts.launch"
+        and c.page in RUN_PAGES
+        and not skip & set(c.args)
+        and "--help" not in c.args
+    ]
+
+
+def run_errors(commands: list[Command]) -> list[str]:
+    """Run each short launch for SHORT_S simulated seconds (4 robots at most); the failures."""
+    errors = []
+    for command in short_runs(commands):
+        args = list(command.args)
+        for flag, value in (("--duration", SHORT_S), ("--robots", None)):
+            if flag in args:
+                at = args.index(flag)
+                if value is not None:
+                    args[at + 1] = value
+                elif int(args[at + 1]) > 4:
+                    args[at + 1] = "4"
+            elif value is not None:
+                args += [flag, value]
+        with tempfile.TemporaryDirectory() as tmp:
+            args += (
+                ["--out", f"{tmp}/run.npz", "--no-save"]
+                if "--save" not in args
+                else ["--out", f"{tmp}/run.npz"]
+            )
+            args = [f"{tmp}/{Path(a).name}" if a.endswith(".rrd") else a for a in args]
+            done = subprocess.run(
+                [sys.executable, "-m", command.module, *args],
+                cwd=ROOT, capture_output=True, text=True, timeout=120,
+            )  # fmt: skip
+        if done.returncode != 0:
+            errors.append(f"{command}: exit {done.returncode}: {done.stderr.strip()[-300:]}")
+    return errors
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.commands:
+        commands = doc_commands()
+        errors = parse_errors(commands) + (run_errors(commands) if args.run else [])
+        ran = len(short_runs(commands)) if args.run else 0
+        print(f"{len(commands)} commands parsed, {ran} run; {len(errors)} failed")
+        for error in errors:
+            print(f"failed: {error}")
+        return 1 if errors else 0
     try:
         stale = stale_pages()
     except (OSError, ValueError) as exc:

@@ -34,3 +34,20 @@ def test_a_stale_page_is_named_and_the_check_exits_1(tmp_path, monkeypatch, caps
     assert docs.main([]) == 0
     assert page.read_text() == f"intro\n{docs.BEGIN}\nnew table\n{docs.END}\nrest\n"
     assert docs.main(["--check"]) == 0
+
+
+def test_every_command_of_the_readme_and_docs_parses() -> None:
+    commands = docs.doc_commands()
+    assert len(commands) > 30  # the extractor finds the docs' commands
+    assert docs.parse_errors(commands) == []
+
+
+def test_a_renamed_flag_in_the_docs_is_caught() -> None:
+    command = docs.Command("README.md", "scripts.launch", ("--no-such-flag",))
+    assert "unrecognized arguments: --no-such-flag" in docs.parse_errors([command])[0]
+
+
+def test_the_short_commands_of_the_readme_and_running_docs_run() -> None:
+    commands = docs.doc_commands()
+    assert len(docs.short_runs(commands)) >= 5
+    assert docs.run_errors(commands) == []

@@ -17,12 +17,16 @@ from world.runtime.codec import WireError
 from world.runtime.session import DEFAULT_ENDPOINT, StopFlag, open_session, session_config
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m world.router", description=__doc__)
     parser.add_argument(
         "--listen", metavar="ENDPOINT", default=DEFAULT_ENDPOINT, help="default: %(default)s"
     )
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
     try:
         config = session_config(mode="router", listen=[args.listen])
     except WireError as exc:
