@@ -11,7 +11,7 @@ import numpy as np
 
 from world.model.errors import desired_points, error_norm, robot_errors
 from world.model.scenario import Scenario
-from world.model.steps import StepTelemetry
+from world.model.steps import LIVE_FIELDS, StepTelemetry
 from world.model.unicycle import predict_states
 
 
@@ -73,15 +73,7 @@ def check_telemetry(scenario: Scenario, telemetry: StepTelemetry) -> None:
         "states": (m, 3),
         "inputs": (m, 2),
         "plans": (m, n, 2),
-        "repaired": (m,),
-        "terminal_residual": (m,),
-        "opening_residual": (m,),
-        "generations": (m,),
-        "deadline_met": (m,),
-        "input_missing": (m,),
-        "stale_bests": (m,),
-        "refined": (m,),
-        "compute_s": (m,),
+        **{f.name: (m,) for f in LIVE_FIELDS if not f.shape},  # per-generation ones below
     }
     if not 0 <= telemetry.k <= scenario.step_count:
         raise TelemetryError(f"k: must be in [0, {scenario.step_count}], got {telemetry.k!r}")
