@@ -37,16 +37,6 @@ def check_duration(duration_s: float, option: str = "--duration") -> None:
         fail(f"{option}: {exc}")
 
 
-def check_writable_folder(folder: Path, option: str) -> None:
-    """Fail (exit 2) unless a file can be written in `folder`: before a run, not after it."""
-    probe = folder / ".ccmpc-write-probe"
-    try:
-        probe.write_text("")
-        probe.unlink()
-    except OSError as exc:
-        fail(f"{option}: cannot write in folder {str(folder)!r}: {exc.strerror or exc}")
-
-
 def add_scenario_arguments(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("scenario")
     group.add_argument("--scenario", type=Path, help="TOML scenario file (default: the paper's)")

@@ -17,7 +17,6 @@ from scripts.campaign_summary import format_table, write_figures, write_summary
 from scripts.cli import (
     ProgressBar,
     add_scenario_arguments,
-    check_writable_folder,
     scenario_from_args,
 )
 from world.model.convergence import (
@@ -26,7 +25,7 @@ from world.model.convergence import (
 from world.model.record import RunRecord
 from world.model.scenario import Scenario, ScenarioError
 from world.model.scenario_file import scenario_from_json
-from world.runtime.cli import fail
+from world.runtime.cli import check_writable_folder, fail
 
 
 @dataclass(frozen=True)

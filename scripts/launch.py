@@ -17,7 +17,6 @@ from pathlib import Path
 from scripts.cli import (
     ProgressBar,
     add_scenario_arguments,
-    check_writable_folder,
     scenario_from_args,
 )
 from scripts.distributed import (
@@ -38,12 +37,14 @@ from world.runtime.cli import (
     add_startup_timeout_argument,
     add_version_argument,
     check_lease,
+    check_out_file,
     check_startup_timeout,
     fail,
 )
 from world.runtime.codec import WireError
 from world.runtime.keys import DEFAULT_PREFIX, KeySpace, new_run_id
 from world.runtime.options import add_run_option_arguments, run_options_from_args
+from world.runtime.served import check_served_size
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -129,11 +130,7 @@ def with_fault_args(scenario: Scenario, args: argparse.Namespace) -> Scenario:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     scenario = with_fault_args(scenario_from_args(args), args)
-    if not args.out.parent.exists():
-        fail(f"--out: folder {str(args.out.parent)!r} does not exist")
-    if args.out.is_dir():
-        fail(f"--out: {str(args.out)!r} is a folder; give the record's file name")
-    check_writable_folder(args.out.parent, "--out")
+    check_out_file(args.out)
     try:
         viz = parse_viz_options(args)
     except VizOptionsError as exc:
@@ -146,6 +143,7 @@ def main(argv: list[str] | None = None) -> int:
         check_startup_timeout(args.startup_timeout)
         options = run_options_from_args(args)
         keys = KeySpace(args.run_id or new_run_id(), args.prefix)
+        check_served_size(scenario, keys.run_id, options.to_wire())
         network = Network.from_args(
             args, robots=scenario.robot_count, lease_s=check_lease(args.lease)
         )

@@ -49,7 +49,7 @@ BROKEN = [
     ("[ccpso]\nrepair = 1\n", "ccpso.repair: must be true or false, got 1"),
     ("[ccpso]\nw_min = 0.95\n", "ccpso.w_min: must be <= w_max = 0.9, got 0.95"),
     ("[ccpso]\nvelocity_clamp = 0\n", "ccpso.velocity_clamp: must be in (0, 1]"),
-    ("[robots]\ninitial = []\n", "robots.initial: needs at least one robot"),
+    ("[robots]\ninitial = []\n", "robots.initial: needs 1 to 1000 robots, got 0"),
     ("[robots]\ninitial = [[0, 0]]\n", "robots.initial[0]: must be a list of 3 numbers"),
     ("[robots]\nleaders = [5]\n", "robots.leaders: 5 is not a robot index"),
     ("[robots]\nleaders = []\n", "robots.leaders: needs at least one leader"),

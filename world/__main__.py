@@ -16,6 +16,7 @@ from world.runtime.cli import (
     add_session_arguments,
     add_startup_timeout_argument,
     add_version_argument,
+    check_out_file,
     check_startup_timeout,
     config_from_args,
     fail,
@@ -25,6 +26,7 @@ from world.runtime.codec import WireError
 from world.runtime.keys import KeySpace
 from world.runtime.options import add_run_option_arguments, run_options_from_args
 from world.runtime.process import run_world
+from world.runtime.served import check_served_size
 from world.runtime.session import DEFAULT_ENDPOINT, StopFlag, check_endpoint
 
 
@@ -88,14 +90,14 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     log = setup_logging("world")
     scenario = read_scenario(args)
-    if not args.out.parent.exists():
-        fail(f"--out: folder {str(args.out.parent)!r} does not exist")
+    check_out_file(args.out)
     if not 0 <= args.wait_viz <= 600:
         fail(f"--wait-viz: must be in [0, 600] seconds, got {args.wait_viz}")
     try:
         check_startup_timeout(args.startup_timeout)
         options = run_options_from_args(args)
         keys = KeySpace(args.run_id, args.prefix)
+        check_served_size(scenario, keys.run_id, options.to_wire())
         if args.router is not None:
             check_endpoint(args.router)
         config = config_from_args(

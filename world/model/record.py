@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import zipfile
+import zlib
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -59,11 +60,12 @@ class _RecordMethods:
         try:
             with np.load(path, allow_pickle=False) as data:
                 values = {f.name: data[f.name] for f in fields(cls) if f.name in data}
-        except (zipfile.BadZipFile, EOFError) as exc:
-            raise ValueError(f"not an .npz archive ({exc})") from None
+        except (zipfile.BadZipFile, EOFError, zlib.error, ValueError) as exc:
+            raise ValueError(f"not an .npz archive, or a damaged one ({exc})") from None
         missing = sorted({"states", "inputs", "scenario"} - set(values))
         if missing:
             raise ValueError(f"not a run record: no {', '.join(missing)}")
+        _check_shapes(values)
         _fill_later_fields(values)
         values["scenario"] = str(values["scenario"])
         try:
@@ -85,6 +87,31 @@ class _RecordMethods:
             plans=self.plans[k],
             **{f.name: getattr(self, f.name)[k] for f in LIVE_FIELDS},
         )
+
+
+def _check_shapes(values: dict[str, np.ndarray]) -> None:
+    """The arrays a record's readers index agree: (K + 1, M, 3) states, (K, M, 2) inputs and
+    the scenario's M robots; ValueError naming the first that does not."""
+    states, inputs = values["states"], values["inputs"]
+    if states.ndim != 3 or states.shape[2] != 3:
+        raise ValueError(f"not a run record: states must be (K + 1, M, 3), got {states.shape}")
+    steps, robots = states.shape[0] - 1, states.shape[1]
+    if inputs.shape != (steps, robots, 2):
+        raise ValueError(
+            f"not a run record: inputs must be ({steps}, {robots}, 2) beside states "
+            f"{states.shape}, got {inputs.shape}"
+        )
+    try:
+        scenario = scenario_from_json(str(values["scenario"]))
+    except ValueError as exc:
+        raise ValueError(f"not a run record: its scenario is not valid ({exc})") from None
+    if scenario.robot_count != robots:
+        raise ValueError(
+            f"not a run record: its scenario has {scenario.robot_count} robots, its states {robots}"
+        )
+    for name in ("plans", *(f.name for f in ROBOT_STEP_FIELDS)):
+        if name in values and values[name].shape[:2] != (steps, robots):
+            raise ValueError(f"not a run record: {name} has shape {values[name].shape}")
 
 
 def _fill_later_fields(values: dict[str, np.ndarray]) -> None:

@@ -10,6 +10,7 @@ import dataclasses
 import functools
 import json
 import math
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -291,6 +292,42 @@ def _lists(d: dict[str, Any]) -> dict[str, Any]:
 # particles, generations and horizon steps of a robot.
 MAX_STEPS = 1_000_000
 MAX_COUNT = 100_000
+MAX_ROBOTS = 1_000
+# A run may use at most this share of the machine's memory, by check_resources' estimate.
+MEMORY_SHARE = 0.5
+
+
+def check_robot_count(count: int, key: str = "robots.initial") -> None:
+    if not 1 <= count <= MAX_ROBOTS:
+        raise ScenarioError(f"{key}: needs 1 to {MAX_ROBOTS} robots, got {count}")
+
+
+def memory_estimate_bytes(scenario: Scenario) -> int:
+    """What a run allocates at most, roughly: the record's per-step arrays (a cost per
+    generation, a plan, states and a few fields per robot-step) and every robot's swarm (about
+    ten arrays of particles x horizon, with their rollouts)."""
+    steps, robots = scenario.step_count, scenario.robot_count
+    n, c = scenario.mpc.horizon_steps, scenario.ccpso
+    record = steps * robots * (c.generations + 2 * n + 32)
+    swarms = robots * c.particles * (12 * 2 * n + 15 * (n + 1))
+    return 8 * (record + swarms)
+
+
+def check_resources(scenario: Scenario) -> None:
+    """A ScenarioError when the run would need more than MEMORY_SHARE of this machine's memory."""
+    try:
+        total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):  # not a POSIX system: no estimate to check
+        return
+    need = memory_estimate_bytes(scenario)
+    if need > MEMORY_SHARE * total:
+        c = scenario.ccpso
+        raise ScenarioError(
+            f"the run needs about {need / 2**30:.1f} GiB ({scenario.robot_count} robots, "
+            f"{scenario.step_count} steps, {c.particles} particles, {c.generations} generations, "
+            f"horizon {scenario.mpc.horizon_steps}), more than {MEMORY_SHARE:.0%} of this "
+            f"machine's {total / 2**30:.1f} GiB"
+        )
 
 
 def check_positive(value: float, key: str) -> None:
@@ -362,5 +399,5 @@ def check_faults(f: FaultConfig) -> None:
         value = getattr(f, key)
         if not 0 <= value <= 1:
             raise ScenarioError(f"faults.{key}: must be in [0, 1], got {value!r}")
-    if f.delay_s < 0:
-        raise ScenarioError(f"faults.delay_s: must be >= 0, got {f.delay_s!r}")
+    if not (math.isfinite(f.delay_s) and f.delay_s >= 0):
+        raise ScenarioError(f"faults.delay_s: must be finite and >= 0, got {f.delay_s!r}")

@@ -31,6 +31,8 @@ from world.model.scenario import (
     check_model,
     check_mpc,
     check_positive,
+    check_resources,
+    check_robot_count,
     check_run,
     complete_neighbors,
     ring_neighbors,
@@ -85,9 +87,8 @@ def scenario_from_dict(data: Mapping[str, Any]) -> Scenario:
     robots = _table(data, "robots")
     _no_unknown(robots, ("initial", "leaders", "neighbors"), "robots.")
     initial = _rows(robots.get("initial", PAPER_INITIAL), 3, "robots.initial")
-    if len(initial) == 0:
-        raise ScenarioError("robots.initial: needs at least one robot, got []")
     count = len(initial)
+    check_robot_count(count)
     default_leaders = (1, 4) if count == len(PAPER_INITIAL) else (0,)
     leaders = _indices(robots.get("leaders", list(default_leaders)), count, "robots.leaders")
     if not leaders:
@@ -102,7 +103,7 @@ def scenario_from_dict(data: Mapping[str, Any]) -> Scenario:
         else [{"start_s": 0.0, "offsets": polygon_offsets(count)}]
     )
     formation = _formation(data.get("formation", default_formation), count)
-    return Scenario(
+    scenario = Scenario(
         run=run,
         model=model,
         mpc=mpc,
@@ -114,6 +115,8 @@ def scenario_from_dict(data: Mapping[str, Any]) -> Scenario:
         formation=formation,
         faults=faults,
     )
+    check_resources(scenario)
+    return scenario
 
 
 def default_scenario(robot_count: int = 5) -> Scenario:
@@ -124,8 +127,7 @@ def default_scenario(robot_count: int = 5) -> Scenario:
     """
     if robot_count == len(PAPER_INITIAL):
         return Scenario()
-    if robot_count < 1:
-        raise ScenarioError(f"--robots: needs at least 1 robot, got {robot_count}")
+    check_robot_count(robot_count, "--robots")
     spacing = 0.25
     initial = [
         [(j - (robot_count - 1) / 2) * spacing, -3.0, math.pi / 2] for j in range(robot_count)

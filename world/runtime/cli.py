@@ -11,6 +11,7 @@ import importlib.metadata
 import logging
 import math
 import sys
+from pathlib import Path
 from typing import NoReturn
 
 import zenoh
@@ -35,6 +36,25 @@ def fail(message: str) -> NoReturn:
     """Print one line naming the problem and exit with code 2 (never a traceback)."""
     print(f"error: {message}", file=sys.stderr)
     raise SystemExit(EXIT_BAD_INPUT)
+
+
+def check_out_file(path: Path, option: str = "--out") -> None:
+    """Fail (exit 2) unless a file can be written at `path`: checked before a run, not after."""
+    if not path.parent.exists():
+        fail(f"{option}: folder {str(path.parent)!r} does not exist")
+    if path.is_dir():
+        fail(f"{option}: {str(path)!r} is a folder; give the record's file name")
+    check_writable_folder(path.parent, option)
+
+
+def check_writable_folder(folder: Path, option: str) -> None:
+    """Fail (exit 2) unless a file can be written in `folder`."""
+    probe = folder / ".ccmpc-write-probe"
+    try:
+        probe.write_text("")
+        probe.unlink()
+    except OSError as exc:
+        fail(f"{option}: cannot write in folder {str(folder)!r}: {exc.strerror or exc}")
 
 
 def add_version_argument(parser: argparse.ArgumentParser) -> None:

@@ -49,6 +49,17 @@ class ServedRun:
     running: bool
 
 
+def check_served_size(scenario: Scenario, run_id: str, options: dict[str, Any]) -> None:
+    """WireError when the world's reply would exceed what a joiner accepts (checked at start,
+    before any process waits for it)."""
+    size = len(encode_scenario(scenario, run_id, options))
+    if size > MAX_SCENARIO_BYTES:
+        raise WireError(
+            f"the scenario encodes to {size:,} bytes, over the {MAX_SCENARIO_BYTES:,}-byte cap of "
+            "the world's scenario reply (fewer waypoints, robots or formation phases)"
+        )
+
+
 def decode_served_run(payload: Payload, *, run_id: str) -> ServedRun:
     msg = open_map(
         payload,

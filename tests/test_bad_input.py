@@ -1,0 +1,109 @@
+"""Bad input that once escaped: one line naming the problem and exit code 2, before any work."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+from helpers import Processes, finish
+
+from world.model.record import RunRecord
+from world.model.scenario_file import default_scenario, scenario_from_dict
+
+
+def one_error_line(processes: Processes, *argv: str) -> str:
+    code, _, stderr = finish(processes.start(*argv), timeout_s=60)
+    lines = stderr.strip().splitlines()
+    assert code == 2 and len(lines) == 1 and "error: " in lines[0], stderr
+    assert "Traceback" not in stderr
+    return lines[0]
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--robots", "1000000000"], "--robots: needs 1 to 1000 robots, got 1000000000"),
+        (["--startup-timeout", "inf"], "--startup-timeout: must be in (0, 3600] seconds, got inf"),
+        (["--startup-timeout", "1e300"], "--startup-timeout: must be in (0, 3600]"),
+        (["--lease", "nan"], "--lease: must be in [0.1, 600] seconds, got nan"),
+        (["--delay-s", "nan"], "faults.delay_s: must be finite and >= 0, got nan"),
+        (["--margin", "nan"], "--margin: must be in [0, 10)"),
+    ],
+)
+def test_launcher_flags(processes: Processes, args: list[str], message: str) -> None:
+    assert message in one_error_line(processes, "-m", "scripts.launch", *args)
+
+
+def test_a_run_too_big_for_the_memory_is_refused_before_it_starts(
+    processes: Processes, tmp_path: Path
+) -> None:
+    toml = tmp_path / "big.toml"
+    toml.write_text("[mpc]\nhorizon_steps = 100000\n[ccpso]\nparticles = 100000\n")
+    line = one_error_line(processes, "-m", "scripts.launch", "--scenario", str(toml))
+    assert "the run needs about" in line and "of this machine's" in line
+
+
+def test_a_scenario_over_the_reply_cap_is_refused_at_launch(
+    processes: Processes, tmp_path: Path
+) -> None:
+    points = ", ".join(f"[{t}.0, {0.01 * t}, 0.0]" for t in range(100_000))
+    toml = tmp_path / "long.toml"
+    toml.write_text(
+        f'[run]\nduration_s = 1.0\n[reference]\nkind = "waypoints"\npoints = [{points}]\n'
+    )
+    line = one_error_line(processes, "-m", "scripts.launch", "--scenario", str(toml))
+    assert "over the 1,048,576-byte cap of the world's scenario reply" in line
+
+
+def test_the_world_refuses_a_folder_as_its_record_before_the_run(
+    processes: Processes, tmp_path: Path
+) -> None:
+    line = one_error_line(processes, "-m", "world", "--run-id", "r", "--out", str(tmp_path))
+    assert "is a folder; give the record's file name" in line
+    assert not list(tmp_path.iterdir()), "nothing written"
+
+
+def test_corrupt_and_inconsistent_records_are_named(tmp_path: Path) -> None:
+    scenario = scenario_from_dict({"run": {"duration_s": 0.4}})
+    from agents.inprocess import run_inprocess
+
+    good = tmp_path / "run.npz"
+    run_inprocess(scenario).save(good)
+    data = dict(np.load(good))
+    cases = {
+        "one_dim": {**data, "states": data["states"][:, 0, 0]},
+        "fewer_robots": {**data, "states": data["states"][:, :2], "inputs": data["inputs"][:, :2]},
+        "short_inputs": {**data, "inputs": data["inputs"][:1]},
+    }
+    for name, arrays in cases.items():
+        np.savez(tmp_path / f"{name}.npz", **arrays)
+    flipped = bytearray(good.read_bytes())
+    flipped[len(flipped) // 2] ^= 0xFF
+    (tmp_path / "flipped.npz").write_bytes(bytes(flipped))
+    expected = {
+        "one_dim": "states must be (K + 1, M, 3)",
+        "fewer_robots": "its scenario has 5 robots, its states 2",
+        "short_inputs": "inputs must be (2, 5, 2)",
+        "flipped": "damaged",
+    }
+    for name, message in expected.items():
+        with pytest.raises(ValueError, match=re.escape(message)):
+            RunRecord.load(tmp_path / f"{name}.npz")
+    assert RunRecord.load(good).states.shape == (3, 5, 3)
+    assert default_scenario(5).robot_count == 5
+
+
+def test_viz_names_a_corrupt_record(processes: Processes, tmp_path: Path) -> None:
+    (tmp_path / "bad.npz").write_bytes(b"PK\x03\x04 not really a zip")
+    line = one_error_line(
+        processes,
+        "-m",
+        "viz",
+        "--record",
+        str(tmp_path / "bad.npz"),
+        "--save",
+        str(tmp_path / "x.rrd"),
+    )
+    assert "--record: cannot read" in line
