@@ -201,6 +201,25 @@ def test_a_killed_agent_is_named_and_the_launcher_exits_nonzero(
     assert group_gone(launcher.pid)
 
 
+def test_when_every_robot_is_gone_the_world_fails_and_keeps_the_steps_done(
+    tmp_path: Path, scenario_file: ScenarioFile, processes: Processes
+) -> None:
+    toml = scenario_file(duration_s=40.0, particles=8, generations=10)
+    out = tmp_path / "run.npz"
+    launcher = processes.launch("--scenario", str(toml), "--out", str(out), "--lease", "0.5")
+    stderr = Stderr(launcher)
+    stderr.wait_steps(2)
+    for j in range(3):
+        os.kill(child_pid(launcher.pid, f"--robot\x00{j}\x00"), signal.SIGKILL)
+    code = launcher.wait(timeout=30)
+    stderr.thread.join(timeout=5)
+    assert code == 1, stderr.text
+    assert "every robot left the run before step" in stderr.text
+    steps = len(RunRecord.load(out).inputs)
+    assert 2 <= steps < 200, steps  # the steps done, not a complete-looking record
+    assert group_gone(launcher.pid)
+
+
 # ---------------------------------------------------------------------------------------------
 # Bad input on the command line
 

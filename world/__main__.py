@@ -122,6 +122,7 @@ def main(argv: list[str] | None = None) -> int:
         stop=stop,
         options=options,
         wait_viz_s=args.wait_viz,
+        gone_grace_s=2 * args.lease + 1.0,  # the agents' grace for the world, the other way
     )
 
 

@@ -63,8 +63,12 @@ class World:
         *,
         options: RunOptions | None = None,
         wait_viz_s: float = 0.0,
+        gone_grace_s: float = 3.0,
     ) -> None:
         self.options = options or RunOptions()
+        # How long the world waits for a robot when every one has left (a router or a link
+        # lost and coming back) before it fails the run.
+        self.gone_grace_s = gone_grace_s
         self.mode = self.options.mode
         lead_in_s = self.options.lead_in_s
         self.wait_viz_s = wait_viz_s
@@ -175,6 +179,8 @@ class World:
             self._idle_until(due, step=k)  # late reports of k - 1: counted, dropped
             self.loop.world_rows["tick_late_s"][k] = max(0.0, time.perf_counter() - due)
             deadline = tick + self.scenario.run.dt_s
+        if not self.presence.alive:  # every robot gone: no run goes on without its robots
+            self._wait_for_a_robot(k)
         self._step_begins(k)
         self.roster = np.array([j in self.presence.ready for j in range(self.scenario.robot_count)])
         self._publish_states(k, tick)
@@ -217,6 +223,20 @@ class World:
                 log.warning("no Rerun logger after %g s; running without", self.wait_viz_s)
                 break
             self._handle(event, step=-1)
+
+    def _wait_for_a_robot(self, k: int) -> None:
+        """Wait gone_grace_s for any robot to be back; else fail the run (the record keeps the
+        steps done)."""
+        until = time.perf_counter() + self.gone_grace_s
+        while not self.presence.ready:
+            event = self.inbox.get(self.stop, until)
+            if event is None:
+                raise RunFailedError(
+                    f"every robot left the run before step {k} of {self.scenario.step_count} "
+                    f"and none came back within {self.gone_grace_s:g} s (the router or the "
+                    "network lost?); the record holds the steps done"
+                )
+            self._handle(event, step=k)
 
     def _idle_until(self, until: float, *, step: int) -> None:
         while (event := self.inbox.get(self.stop, until)) is not None:
@@ -320,13 +340,16 @@ def run_world(
     stop: StopFlag,
     options: RunOptions | None = None,
     wait_viz_s: float = 0.0,
+    gone_grace_s: float = 3.0,
 ) -> int:
     """Run the world until the scenario ends or a signal; write the record; the exit code.
 
     options: the run's options, served to the agents with the scenario; wait_viz_s: once the
     robots are ready, wait up to this long for the Rerun logger's token.
     """
-    world = World(scenario, keys, stop, options=options, wait_viz_s=wait_viz_s)
+    world = World(
+        scenario, keys, stop, options=options, wait_viz_s=wait_viz_s, gone_grace_s=gone_grace_s
+    )
     try:
         session = open_session(config)
     except zenoh.ZError as exc:
