@@ -248,8 +248,13 @@ def _steps(
     while True:
         own = mailbox.begin_step()
         k = own.k
-        if k >= scenario.step_count:
-            return  # the states at t_K: the world has applied the last step
+        if k >= scenario.step_count:  # the states at t_K: the world has applied the last step
+            if previous_step != scenario.step_count - 1:  # a forged end, or this agent fell out
+                raise RunFailedError(
+                    f"the run ended (states of step {k}) while this robot's last step was "
+                    f"{previous_step}, not {scenario.step_count - 1}"
+                )
+            return
         if own.roster is not None and not own.roster[robot]:
             mailbox.next_step()  # not (yet) waited for: rejoin at a later step
             continue
