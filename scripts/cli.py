@@ -8,7 +8,7 @@ import time
 from pathlib import Path
 from typing import TextIO
 
-from world.model.scenario import Scenario, ScenarioError
+from world.model.scenario import OPTIMIZERS, Scenario, ScenarioError
 from world.model.scenario_file import default_scenario, load_scenario, with_overrides
 from world.runtime.cli import fail
 
@@ -46,7 +46,7 @@ def add_scenario_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--seed", type=int, help="override run.seed")
     group.add_argument("--duration", type=float, help="override run.duration_s (seconds)")
     group.add_argument("--no-repair", action="store_true", help="override ccpso.repair = false")
-    group.add_argument("--optimizer", choices=("ccpso", "sqp"), help="override mpc.optimizer")
+    group.add_argument("--optimizer", choices=OPTIMIZERS, help="override mpc.optimizer")
 
 
 def scenario_from_args(args: argparse.Namespace) -> Scenario:

@@ -107,3 +107,8 @@ def test_viz_names_a_corrupt_record(processes: Processes, tmp_path: Path) -> Non
         str(tmp_path / "x.rrd"),
     )
     assert "--record: cannot read" in line
+
+
+def test_the_centralised_reference_is_refused_over_zenoh(processes: Processes) -> None:
+    line = one_error_line(processes, "-m", "scripts.launch", "--optimizer", "central")
+    assert "runs in one process only (--transport inproc)" in line

@@ -44,7 +44,7 @@ BROKEN = [
     ("[mpc]\nhorizon_steps = 0\n", "mpc.horizon_steps: must be >= 1, got 0"),
     ("[mpc]\nq = [0.1, 0.1]\n", "mpc.q: must be a list of 3 numbers"),
     ("[mpc]\nr = [-1.0, 0.0]\n", "mpc.r: every weight must be >= 0"),
-    ('[mpc]\noptimizer = "ga"\n', 'mpc.optimizer: must be "ccpso" or "sqp"'),
+    ('[mpc]\noptimizer = "ga"\n', 'mpc.optimizer: must be one of "ccpso", "sqp", "central"'),
     ("[ccpso]\nparticles = 0\n", "ccpso.particles: must be >= 1, got 0"),
     ("[ccpso]\nrepair = 1\n", "ccpso.repair: must be true or false, got 1"),
     ("[ccpso]\nw_min = 0.95\n", "ccpso.w_min: must be <= w_max = 0.9, got 0.95"),

@@ -31,6 +31,10 @@ StopEarly = Callable[[int], bool]
 SOLVERS: dict[str, tuple[str, str]] = {
     "ccpso": ("agents.mpc.ccpso", "CcpsoSearch"),
     "sqp": ("agents.mpc.sqp", "SqpSearch"),
+    "central": ("agents.mpc.central", "CentralSearch"),
+    "central-free": ("agents.mpc.central", "CentralFreeSearch"),
+    "exact": ("agents.mpc.central", "ExactSearch"),
+    "exact-1": ("agents.mpc.central", "ExactOneSearch"),
 }
 
 

@@ -108,7 +108,10 @@ KEY_DOCS: dict[str, str] = {
     "mpc.horizon_steps": "N (T = N dt); 1 to 100,000",
     "mpc.q": "Q weights of e_j = [e_x, e_y, e_theta]; each > 0",
     "mpc.r": "R weights of the input [v, omega]; each >= 0 (the paper gives none)",
-    "mpc.optimizer": '`"ccpso"` (the paper\'s) or `"sqp"` (the SLSQP baseline)',
+    "mpc.optimizer": '`"ccpso"` (the paper\'s), `"sqp"` (the SLSQP baseline), `"central"` '
+    '(the joint optimum with e_jy(t_k + T) = 0 for every robot; in one process), `"central-free"` '
+    '(without it), `"exact"` or `"exact-1"` (each robot\'s exact best response, two or one '
+    "exchanges a step); the last four need `pip install -e '.[optimum]'` (CasADi)",
     "ccpso.particles": "swarm size; 1 to 100,000",
     "ccpso.generations": "L, generations per step; 1 to 100,000",
     "ccpso.w_max": "inertia weight at the first generation (17); >= w_min",
@@ -290,6 +293,11 @@ def _lists(d: dict[str, Any]) -> dict[str, Any]:
 
 # Upper bounds that keep the arrays a run allocates within memory: a run's steps, and the
 # particles, generations and horizon steps of a robot.
+# The optimisers a scenario may name (agents.mpc.solver.SOLVERS runs them): the paper's CCPSO,
+# the SQP baseline, the centralised optimum (in one process; "-free": no terminal constraint)
+# and the exact distributed reference (IPOPT best responses, two exchanges a step, or one).
+OPTIMIZERS = ("ccpso", "sqp", "central", "central-free", "exact", "exact-1")
+IN_PROCESS_ONLY = ("central", "central-free")
 MAX_STEPS = 1_000_000
 MAX_COUNT = 100_000
 MAX_ROBOTS = 1_000
@@ -374,8 +382,9 @@ def check_mpc(mpc: MpcConfig) -> None:
         raise ScenarioError(f"mpc.q: every weight must be > 0, got {list(mpc.q)!r}")
     if not all(r >= 0 for r in mpc.r):
         raise ScenarioError(f"mpc.r: every weight must be >= 0, got {list(mpc.r)!r}")
-    if mpc.optimizer not in ("ccpso", "sqp"):
-        raise ScenarioError(f'mpc.optimizer: must be "ccpso" or "sqp", got {mpc.optimizer!r}')
+    if mpc.optimizer not in OPTIMIZERS:
+        known = ", ".join(f'"{name}"' for name in OPTIMIZERS)
+        raise ScenarioError(f"mpc.optimizer: must be one of {known}, got {mpc.optimizer!r}")
 
 
 def check_ccpso(c: CcpsoConfig) -> None:

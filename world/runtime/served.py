@@ -9,7 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from world.model.scenario import Scenario, ScenarioError
+from world.model.scenario import IN_PROCESS_ONLY, Scenario, ScenarioError
 from world.model.scenario_file import scenario_from_json
 from world.runtime.codec import (
     Payload,
@@ -50,8 +50,14 @@ class ServedRun:
 
 
 def check_served_size(scenario: Scenario, run_id: str, options: dict[str, Any]) -> None:
-    """WireError when the world's reply would exceed what a joiner accepts (checked at start,
+    """WireError when the world cannot serve the scenario to its agents: its reply would exceed
+    what a joiner accepts, or its optimiser needs every robot in one process (checked at start,
     before any process waits for it)."""
+    if scenario.mpc.optimizer in IN_PROCESS_ONLY:
+        raise WireError(
+            f"mpc.optimizer = {scenario.mpc.optimizer!r} solves one joint problem over every "
+            "robot: it runs in one process only (--transport inproc)"
+        )
     size = len(encode_scenario(scenario, run_id, options))
     if size > MAX_SCENARIO_BYTES:
         raise WireError(
