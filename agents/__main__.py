@@ -47,6 +47,7 @@ def main(argv: list[str] | None = None) -> int:
             listen_default=None,
             peer_default=DEFAULT_ENDPOINT,
             connect_timeout_s=args.startup_timeout,
+            member=f"robot-{args.robot}",
         )
     except WireError as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -33,7 +33,22 @@ from world.model.scenario import Scenario
 from world.runtime.cli import DEFAULT_LEASE_S, EXIT_FAILED, EXIT_OK, EXIT_STOPPED
 from world.runtime.codec import WireError
 from world.runtime.keys import KeySpace
-from world.runtime.session import Presence, StopFlag, check_endpoint, session_config
+from world.runtime.members import (
+    LAUNCHER,
+    VIEWER,
+    WORLD,
+    SecurityError,
+    check_member,
+    load_member,
+    robot_member,
+)
+from world.runtime.secure_config import (
+    check_user_file,
+    client_settings,
+    tls_endpoints,
+    zenoh_config,
+)
+from world.runtime.session import Presence, StopFlag, check_endpoint, session_settings
 from world.runtime.spawn import child_environment
 from world.runtime.telemetry import decode_telemetry
 from world.runtime.wire import Limits
@@ -62,6 +77,17 @@ class Network:
     mode: str
     endpoint: str
     lease_s: float = DEFAULT_LEASE_S
+    credentials: Path | None = None  # a prepared run's folder: each child gets its member's
+    zenoh_config: Path | None = None  # the user's Zenoh file, passed to every child
+
+    def member_argv(self, member: str) -> list[str]:
+        """The options that tell a child which member it is (none for an open run)."""
+        out = []
+        if self.credentials is not None:
+            out += ["--credentials", str(self.credentials / member)]
+        if self.zenoh_config is not None:
+            out += ["--zenoh-config", str(self.zenoh_config)]
+        return out
 
     @classmethod
     def from_args(
@@ -69,6 +95,21 @@ class Network:
     ) -> Network:
         """From --router, --connect or --listen; with none of them, a peer mesh on loopback, or
         past PEER_MESH_MAX_ROBOTS robots a router the world opens on loopback."""
+        zcfg = getattr(args, "zenoh_config", None)
+        if zcfg is not None:
+            check_user_file(zcfg)
+            zcfg = zcfg.resolve()
+        credentials = getattr(args, "credentials", None)
+        if credentials is not None:
+            if args.connect is None:
+                raise SecurityError(
+                    "--credentials: the run's members join its router: start python -m "
+                    "world.router --credentials DIR/router --listen tls/HOST:PORT, then give "
+                    "--connect tls/HOST:PORT (not --router or --listen)"
+                )
+            ep = tls_endpoints([args.connect], "--connect")[0]
+            net = ("--connect", ep)
+            return cls(net, net, "client", ep, lease_s, credentials.resolve(), zcfg)
         router = args.router
         no_network = args.router is None and args.connect is None and args.listen is None
         if no_network and robots > PEER_MESH_MAX_ROBOTS:
@@ -80,22 +121,37 @@ class Network:
             )
         if router is not None:
             ep = check_endpoint(router)
-            return cls(("--router", ep), ("--connect", ep), "client", ep, lease_s)
+            return cls(("--router", ep), ("--connect", ep), "client", ep, lease_s, None, zcfg)
         if args.connect is not None:
             ep = check_endpoint(args.connect)
-            return cls(("--connect", ep), ("--connect", ep), "client", ep, lease_s)
+            return cls(("--connect", ep), ("--connect", ep), "client", ep, lease_s, None, zcfg)
         ep = check_endpoint(args.listen or f"tcp/127.0.0.1:{free_port()}")
-        return cls(("--listen", ep), ("--peer", ep), "peer", ep, lease_s)
+        return cls(("--listen", ep), ("--peer", ep), "peer", ep, lease_s, None, zcfg)
 
     def launcher_config(self, connect_timeout_s: float) -> zenoh.Config:
-        if self.mode == "client":
-            return session_config(
+        if self.credentials is not None:
+            member = load_member(self.credentials / LAUNCHER)
+            settings = client_settings(
+                member, [self.endpoint], connect_timeout_s=connect_timeout_s, lease_s=self.lease_s
+            )
+        elif self.mode == "client":
+            settings = session_settings(
                 mode="client",
                 connect=[self.endpoint],
                 connect_timeout_s=connect_timeout_s,
                 lease_s=self.lease_s,
             )
-        return session_config(mode="peer", connect=[self.endpoint], lease_s=self.lease_s)
+        else:
+            settings = session_settings(mode="peer", connect=[self.endpoint], lease_s=self.lease_s)
+        return zenoh_config(settings, self.zenoh_config)
+
+    def check_members(self, robots: int, keys: KeySpace, viewer: bool) -> None:
+        """Every member folder this run's children need is there, and of this run."""
+        if self.credentials is None:
+            return
+        members = [WORLD, LAUNCHER, *(robot_member(j) for j in range(robots))]
+        for name in members + ([VIEWER] if viewer else []):
+            check_member(load_member(self.credentials / name), name, keys.run_id, keys.prefix)
 
 
 def compile_kernels(scenario: Scenario) -> None:
@@ -204,12 +260,14 @@ def run_distributed(
         common += ["--startup-timeout", f"{startup_timeout_s:g}"]
         recording = viz is not None and viz.enabled
         world = [*common, "--scenario", str(scenario_file), "--out", str(out), *network.world]
+        world += network.member_argv(WORLD)
         world += [*(world_options or []), *(["--wait-viz", f"{VIZ_WAIT_S:g}"] if recording else [])]
         children.start("world", "world", world)
         if recording:
             logger = _start_logger(viz, keys, network, scenario_file, children.env)
         for j in range(scenario.robot_count):
             agent = [*common, "--robot", str(j), *network.agent, *(agent_options or [])]
+            agent += network.member_argv(robot_member(j))
             children.start(f"agent {j}", "agents", agent)
         supervisor = Supervisor(
             scenario, keys, children, stop, startup_timeout_s=startup_timeout_s, restart=restart
@@ -231,7 +289,7 @@ def _start_logger(
         viz,
         run_id=keys.run_id,
         prefix=keys.prefix,
-        network=network.agent,
+        network=[*network.agent, *network.member_argv(VIEWER)],
         scenario_file=scenario_file,
     )
     return subprocess.Popen(argv, env=env, stdin=subprocess.DEVNULL, start_new_session=True)

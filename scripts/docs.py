@@ -109,6 +109,7 @@ PARSERS = {
     "scripts.compare_records": "scripts.compare_records",
     "world": "world.__main__",
     "world.router": "world.router",
+    "world.runtime.credentials": "world.runtime.credentials",
     "agents": "agents.__main__",
     "viz": "viz.__main__",
 }
@@ -121,6 +122,9 @@ PLACEHOLDERS = {
     "FILE": "world/scenarios/paper.toml",
     "tcp/HOST_A:7447": "tcp/127.0.0.1:7447",
     "tcp/HOST:PORT": "tcp/127.0.0.1:7447",
+    "tls/HOST_A:7447": "tls/127.0.0.1:7447",
+    "HOST_A": "127.0.0.1",
+    "DIR": "/tmp/ccmpc-run-credentials",
 }
 RUN_PAGES = ("README.md", "docs/running.md")
 SHORT_S = "0.4"

@@ -34,6 +34,7 @@ from world.runtime.cli import (
     DEFAULT_LEASE_S,
     EXIT_OK,
     EXIT_STOPPED,
+    add_security_arguments,
     add_startup_timeout_argument,
     add_version_argument,
     check_lease,
@@ -94,6 +95,12 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="SECONDS",
         help="a silent (frozen) process counts as gone after this (default: %(default)s)",
     )
+    add_security_arguments(
+        group,
+        credentials_help="a prepared run's folder (python -m world.runtime.credentials "
+        "prepare): each process gets its member's folder; needs --connect tls/HOST:PORT of the "
+        "run's router (python -m world.router --credentials DIR/router)",
+    )
     group.add_argument(
         "--restart",
         action="store_true",
@@ -142,11 +149,12 @@ def main(argv: list[str] | None = None) -> int:
     try:
         check_startup_timeout(args.startup_timeout)
         options = run_options_from_args(args)
-        keys = KeySpace(args.run_id or new_run_id(), args.prefix)
+        keys = run_keys(args, scenario.robot_count)
         check_served_size(scenario, keys.run_id, options.to_wire())
         network = Network.from_args(
             args, robots=scenario.robot_count, lease_s=check_lease(args.lease)
         )
+        network.check_members(scenario.robot_count, keys, viewer=viz is not None and viz.enabled)
     except WireError as exc:
         fail(str(exc))
     lease = ["--lease", f"{args.lease:g}"]
@@ -163,6 +171,28 @@ def main(argv: list[str] | None = None) -> int:
         viz=viz,
         mode=options.mode,
     )
+
+
+def run_keys(args: argparse.Namespace, robots: int) -> KeySpace:
+    """The run's key space: --run-id (default: a new one), or a prepared run's own."""
+    if args.credentials is None:
+        return KeySpace(args.run_id or new_run_id(), args.prefix)
+    from world.runtime.credentials import load_run
+
+    run = load_run(args.credentials)
+    if args.run_id is not None and args.run_id != run["run_id"]:
+        raise WireError(
+            f"--run-id: {args.run_id!r}, but --credentials were prepared for {run['run_id']!r}"
+        )
+    if args.prefix != DEFAULT_PREFIX and args.prefix != run["prefix"]:
+        raise WireError(
+            f"--prefix: {args.prefix!r}, but --credentials were prepared for {run['prefix']!r}"
+        )
+    if run["robots"] != robots:
+        raise WireError(
+            f"--credentials: prepared for {run['robots']} robots, the scenario has {robots}"
+        )
+    return KeySpace(run["run_id"], run["prefix"])
 
 
 def run_local(scenario: Scenario, out: Path, viz: VizOptions | None = None) -> int:

@@ -19,7 +19,7 @@ from pathlib import Path
 
 from viz.options import VizOptionsError, add_viz_arguments, viz_options_from_args
 from viz.runner import fail, from_pipe, replay
-from world.runtime.keys import DEFAULT_PREFIX
+from world.runtime.cli import add_session_arguments
 from world.runtime.session import StopFlag
 
 
@@ -55,15 +55,7 @@ def build_parser() -> argparse.ArgumentParser:
         "gets the CPU first (default: %(default)s; 0 keeps it)",
     )
     add_viz_arguments(parser, default_save=None)
-    group = parser.add_argument_group("network (Zenoh; multicast scouting is always off)")
-    group.add_argument("--listen", metavar="ENDPOINT", help="peer mode: listen here")
-    group.add_argument(
-        "--peer", metavar="ENDPOINT", action="append", help="peer mode: connect to this peer"
-    )
-    group.add_argument(
-        "--connect", metavar="ENDPOINT", help="client mode: join the Zenoh router at ENDPOINT"
-    )
-    group.add_argument("--prefix", default=DEFAULT_PREFIX, help="key prefix (default: %(default)s)")
+    add_session_arguments(parser, listen_default=None, peer_default=None)
     return parser
 
 

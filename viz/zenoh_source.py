@@ -49,7 +49,7 @@ QUERY_TIMEOUT_S = 5.0
 def from_zenoh(args: argparse.Namespace, options: VizOptions, stop: StopFlag) -> int:
     try:
         keys = KeySpace(args.run_id, args.prefix)
-        config = config_from_args(args, listen_default=None, peer_default=None)
+        config = config_from_args(args, listen_default=None, peer_default=None, member="viewer")
     except WireError as exc:
         fail(str(exc))
     if not args.startup_timeout > 0:

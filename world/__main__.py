@@ -101,7 +101,11 @@ def main(argv: list[str] | None = None) -> int:
         if args.router is not None:
             check_endpoint(args.router)
         config = config_from_args(
-            args, listen_default=DEFAULT_ENDPOINT, peer_default=None, router=args.router
+            args,
+            listen_default=DEFAULT_ENDPOINT,
+            peer_default=None,
+            router=args.router,
+            member="world",
         )
     except WireError as exc:
         fail(str(exc))

@@ -1,7 +1,9 @@
 """`python -m world.router`: a Zenoh router for runs that span hosts (no zenohd binary needed).
 
 Worlds, agents and launchers on any host join it with `--connect ENDPOINT`; any number of runs
-can share it, each in its own key space. Runs until SIGINT or SIGTERM.
+can share it, each in its own key space. With `--credentials DIR/router` (a prepared run's
+router folder) it listens on tls/ endpoints only, admits only that run's members (mutual TLS
+and a password each) and enforces the run's access-control list. Runs until SIGINT or SIGTERM.
 """
 
 from __future__ import annotations
@@ -12,9 +14,15 @@ import time
 
 import zenoh
 
-from world.runtime.cli import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_OK
+from world.runtime.cli import (
+    EXIT_BAD_INPUT,
+    EXIT_FAILED,
+    EXIT_OK,
+    add_security_arguments,
+    router_config_from_args,
+)
 from world.runtime.codec import WireError
-from world.runtime.session import DEFAULT_ENDPOINT, StopFlag, open_session, session_config
+from world.runtime.session import DEFAULT_ENDPOINT, StopFlag, open_session
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -22,13 +30,18 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--listen", metavar="ENDPOINT", default=DEFAULT_ENDPOINT, help="default: %(default)s"
     )
+    add_security_arguments(
+        parser,
+        credentials_help="the router's folder of a prepared run (DIR/router): admit only the "
+        "run's members and enforce its access-control list; needs --listen tls/HOST:PORT",
+    )
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        config = session_config(mode="router", listen=[args.listen])
+        config = router_config_from_args(args)
     except WireError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT

@@ -18,7 +18,14 @@ import zenoh
 
 from world.runtime.codec import WireError
 from world.runtime.keys import DEFAULT_PREFIX
-from world.runtime.session import LOOPBACK_ANY_PORT, session_config
+from world.runtime.members import ROUTER, SecurityError, check_member, load_member
+from world.runtime.secure_config import (
+    check_user_file,
+    client_settings,
+    router_settings,
+    zenoh_config,
+)
+from world.runtime.session import LOOPBACK_ANY_PORT, session_settings
 
 EXIT_OK = 0
 EXIT_FAILED = 1
@@ -97,10 +104,27 @@ def check_startup_timeout(timeout_s: float) -> float:
     return timeout_s
 
 
+def add_security_arguments(
+    parser: argparse.ArgumentParser | argparse._ArgumentGroup,
+    *,
+    credentials_help: str = "this member's folder of a prepared run (python -m "
+    "world.runtime.credentials prepare): mutual TLS, a password and the run's access-control "
+    "list; needs --connect tls/HOST:PORT",
+) -> None:
+    """--zenoh-config FILE and --credentials DIR, for every process that opens a session."""
+    parser.add_argument(
+        "--zenoh-config",
+        type=Path,
+        metavar="FILE",
+        help="Zenoh's own JSON5 configuration, with the project's settings on top",
+    )
+    parser.add_argument("--credentials", type=Path, metavar="DIR", help=credentials_help)
+
+
 def add_session_arguments(
     parser: argparse.ArgumentParser, *, listen_default: str | None, peer_default: str | None
 ) -> None:
-    """The same network options for the world, the agents and the launcher."""
+    """The same network options for the world, the agents and the logger."""
     group = parser.add_argument_group("network (Zenoh; multicast scouting is always off)")
     group.add_argument(
         "--listen",
@@ -125,6 +149,7 @@ def add_session_arguments(
         metavar="SECONDS",
         help="Zenoh lease: a silent process counts as gone after this (default: %(default)s)",
     )
+    add_security_arguments(group)
 
 
 def check_lease(lease_s: float) -> float:
@@ -140,22 +165,76 @@ def config_from_args(
     peer_default: str | None,
     router: str | None = None,
     connect_timeout_s: float = 60.0,
+    member: str | None = None,
 ) -> zenoh.Config:
-    """The session config the options describe (router: listen there in router mode)."""
+    """The session config the options describe (router: listen there in router mode).
+
+    member: who this process is in a secure run ("world", "robot-<j>", "viewer"): with
+    --credentials the folder must be that member's, of this run id and prefix.
+    """
     lease_s = check_lease(getattr(args, "lease", DEFAULT_LEASE_S))
+    user_file = getattr(args, "zenoh_config", None)
+    credentials = getattr(args, "credentials", None)
+    if user_file is not None:
+        check_user_file(user_file)
+    if credentials is not None:
+        return _secure_config(args, credentials, member, router, connect_timeout_s, lease_s)
     if router is not None:
         if args.connect or args.peer:
             raise WireError("--router: cannot be combined with --connect or --peer")
-        return session_config(mode="router", listen=[router], lease_s=lease_s)
-    if args.connect is not None:
+        settings = session_settings(mode="router", listen=[router], lease_s=lease_s)
+    elif args.connect is not None:
         if args.listen or args.peer:
             raise WireError("--connect: a client cannot also --listen or --peer")
-        return session_config(
+        settings = session_settings(
             mode="client",
             connect=[args.connect],
             connect_timeout_s=connect_timeout_s,
             lease_s=lease_s,
         )
-    listen = [args.listen or listen_default or LOOPBACK_ANY_PORT]
-    peers = args.peer if args.peer else ([peer_default] if peer_default else [])
-    return session_config(mode="peer", listen=listen, connect=peers, lease_s=lease_s)
+    else:
+        listen = [args.listen or listen_default or LOOPBACK_ANY_PORT]
+        peers = args.peer if args.peer else ([peer_default] if peer_default else [])
+        settings = session_settings(mode="peer", listen=listen, connect=peers, lease_s=lease_s)
+    return zenoh_config(settings, user_file)
+
+
+def _secure_config(
+    args: argparse.Namespace,
+    credentials: Path,
+    member: str | None,
+    router: str | None,
+    connect_timeout_s: float,
+    lease_s: float,
+) -> zenoh.Config:
+    if member is None:  # pragma: no cover - every entry point names its member
+        raise SecurityError("--credentials: this process is no member of a secure run")
+    if router is not None or args.listen or args.peer:
+        raise SecurityError(
+            "--credentials: a member joins the run's router with --connect tls/HOST:PORT "
+            "(start it with python -m world.router --credentials DIR/router), not "
+            "--router, --listen or --peer"
+        )
+    if args.connect is None:
+        raise SecurityError("--credentials: needs --connect tls/HOST:PORT (the run's router)")
+    found = check_member(
+        load_member(credentials), member, getattr(args, "run_id", None), args.prefix
+    )
+    settings = client_settings(
+        found, [args.connect], connect_timeout_s=connect_timeout_s, lease_s=lease_s
+    )
+    return zenoh_config(settings, getattr(args, "zenoh_config", None))
+
+
+def router_config_from_args(args: argparse.Namespace) -> zenoh.Config:
+    """`python -m world.router`'s config: open on --listen, or with --credentials DIR/router the
+    run's mutual TLS, passwords and access-control list (tls/ endpoints only)."""
+    user_file = getattr(args, "zenoh_config", None)
+    if user_file is not None:
+        check_user_file(user_file)
+    if args.credentials is None:
+        settings = session_settings(mode="router", listen=[args.listen])
+    else:
+        found = check_member(load_member(args.credentials), ROUTER, None, None)
+        settings = router_settings(found, [args.listen])
+    return zenoh_config(settings, user_file)

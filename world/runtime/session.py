@@ -11,7 +11,7 @@ import queue
 import re
 import signal
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from typing import Any
 
 import zenoh
@@ -22,6 +22,8 @@ from world.runtime.keys import KeySpace
 MODES = ("peer", "client", "router")
 LOOPBACK_ANY_PORT = "tcp/127.0.0.1:0"
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+# A client or peer retries a link it lost (or could not open yet) this often.
+CONNECT_RETRY = {"period_init_ms": 50, "period_max_ms": 1000, "period_increase_factor": 2}
 
 _ENDPOINT = re.compile(r"(tcp|udp|tls|quic|ws)/(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9_.-]+):(\d{1,5})")
 
@@ -34,6 +36,38 @@ def check_endpoint(endpoint: str) -> str:
             f"endpoint: must be proto/host:port (e.g. {DEFAULT_ENDPOINT}), got {endpoint!r}"
         )
     return endpoint
+
+
+def session_settings(
+    *,
+    mode: str = "peer",
+    listen: Sequence[str] = (),
+    connect: Sequence[str] = (),
+    connect_timeout_s: float = 60.0,
+    lease_s: float | None = None,
+) -> dict[str, Any]:
+    """The settings of session_config as a plain dict in Zenoh's configuration layout."""
+    if mode not in MODES:
+        raise WireError(f"mode: must be one of {', '.join(MODES)}, got {mode!r}")
+    listen = [check_endpoint(e) for e in listen]
+    connect = [check_endpoint(e) for e in connect]
+    if mode == "peer" and not listen:
+        listen = [LOOPBACK_ANY_PORT]
+    if mode == "client" and (listen or not connect):
+        raise WireError("client mode: needs a router to --connect to and listens on nothing")
+    if mode == "router" and not listen:
+        raise WireError("router mode: needs an endpoint to listen on")
+    settings: dict[str, Any] = {
+        "mode": mode,
+        "scouting": {"multicast": {"enabled": False}},
+        "listen": {"endpoints": listen},
+        "connect": {"endpoints": connect, "retry": dict(CONNECT_RETRY)},
+    }
+    if mode == "client":
+        settings["connect"]["timeout_ms"] = round(connect_timeout_s * 1000)
+    if lease_s is not None:
+        settings["transport"] = {"link": {"tx": {"lease": round(lease_s * 1000)}}}
+    return settings
 
 
 def session_config(
@@ -52,34 +86,50 @@ def session_config(
     router: listens on `listen`, routes for clients (no zenohd binary needed).
     lease_s: how long a silent (e.g. SIGSTOPped) session keeps its liveliness tokens.
     """
-    if mode not in MODES:
-        raise WireError(f"mode: must be one of {', '.join(MODES)}, got {mode!r}")
-    listen = [check_endpoint(e) for e in listen]
-    connect = [check_endpoint(e) for e in connect]
-    if mode == "peer" and not listen:
-        listen = [LOOPBACK_ANY_PORT]
-    if mode == "client" and (listen or not connect):
-        raise WireError("client mode: needs a router to --connect to and listens on nothing")
-    if mode == "router" and not listen:
-        raise WireError("router mode: needs an endpoint to listen on")
-    config = zenoh.Config()
-    config.insert_json5("mode", json.dumps(mode))
-    config.insert_json5("scouting/multicast/enabled", "false")
-    config.insert_json5("listen/endpoints", json.dumps(listen))
-    config.insert_json5("connect/endpoints", json.dumps(connect))
-    config.insert_json5(
-        "connect/retry",
-        json.dumps({"period_init_ms": 50, "period_max_ms": 1000, "period_increase_factor": 2}),
+    settings = session_settings(
+        mode=mode,
+        listen=listen,
+        connect=connect,
+        connect_timeout_s=connect_timeout_s,
+        lease_s=lease_s,
     )
-    if mode == "client":
-        config.insert_json5("connect/timeout_ms", json.dumps(round(connect_timeout_s * 1000)))
-    if lease_s is not None:
-        config.insert_json5("transport/link/tx/lease", json.dumps(round(lease_s * 1000)))
+    return insert_settings(zenoh.Config(), settings)
+
+
+def insert_settings(
+    config: zenoh.Config, settings: Mapping[str, Any], path: str = ""
+) -> zenoh.Config:
+    """`config` with `settings` inserted leaf by leaf, so that what `config` had elsewhere stays
+    (a user's file under ours). A section Zenoh keeps unset (e.g. connect/retry) takes no leaf:
+    it is inserted whole. A value Zenoh refuses raises zenoh.ZError naming its path."""
+    for key, value in settings.items():
+        here = f"{path}/{key}" if path else key
+        if isinstance(value, Mapping) and value:
+            try:
+                insert_settings(config, value, here)
+            except zenoh.ZError as exc:
+                try:
+                    config.insert_json5(here, json.dumps(value))
+                except zenoh.ZError:
+                    raise exc from None
+        else:
+            try:
+                config.insert_json5(here, json.dumps(value))
+            except zenoh.ZError as exc:
+                raise zenoh.ZError(f"{here}: {exc}") from None
     return config
 
 
-# ---------------------------------------------------------------------------------------------
-# Signals
+def flatten(settings: Mapping[str, Any], path: str = "") -> list[tuple[str, Any]]:
+    """(slash path, value) for every non-object leaf, in order: what insert_json5 takes."""
+    out: list[tuple[str, Any]] = []
+    for key, value in settings.items():
+        here = f"{path}/{key}" if path else key
+        if isinstance(value, Mapping) and value:
+            out += flatten(value, here)
+        else:
+            out.append((here, value))
+    return out
 
 
 class StopRequestedError(Exception):
