@@ -34,7 +34,7 @@ from viz import recording as rec
 from world.model.convergence import THRESHOLD
 from world.model.record import RunRecord
 from world.model.scenario_file import default_scenario
-from world.runtime.session import freeze_heap
+from world.runtime.session import RunFailedError, freeze_heap
 from world.runtime.wire import encode_best, encode_state
 
 SWARM = {"particles": 12, "generations": 40}  # the small realtime scenario's
@@ -387,3 +387,16 @@ def test_freeze_heap_leaves_a_full_collection_nothing_of_start_up_to_walk() -> N
         assert not gc.get_objects(generation=2)
     finally:
         gc.unfreeze()
+
+
+@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
+def test_a_second_state_of_one_step_fails_lockstep_and_is_dropped_in_realtime(mode: str) -> None:
+    mailbox = robot_0_mailbox(AgentOptions(mode=mode))
+    state = encode_state(0, 1, np.array([0.0, -3.0, 1.5]))
+    mailbox.handle(("data", ("state", 1), state))
+    if mode == "lockstep":
+        with pytest.raises(RunFailedError, match="two states of step 0 for robot 1"):
+            mailbox.handle(("data", ("state", 1), state))
+    else:
+        mailbox.handle(("data", ("state", 1), state))
+        assert mailbox.drops.bad == 1

@@ -28,7 +28,7 @@ from world.model.scenario_file import default_scenario
 from world.runtime.keys import KeySpace, new_run_id
 from world.runtime.options import RunOptions
 from world.runtime.process import World
-from world.runtime.session import StopFlag
+from world.runtime.session import RunFailedError, StopFlag
 from world.runtime.wire import StepReport, encode_report
 
 
@@ -263,3 +263,18 @@ def test_an_agent_refines_only_after_its_first_step_and_while_the_tick_is_ahead(
     clock.slowest_s = 0.001
     clock.begin(now - 0.2, tick=time.perf_counter() + REFINE_MARGIN_S / 2)  # the tick is near
     assert not clock.can_refine()
+
+
+def test_two_final_reports_of_one_step_fail_a_lockstep_run_and_are_dropped_in_realtime() -> None:
+    lockstep = World(default_scenario(ROBOTS), KeySpace(new_run_id()), StopFlag())
+    lockstep.running = True
+    lockstep.reports, lockstep.received, lockstep.refined = {}, {}, set()
+    tick = time.perf_counter()
+    arrive(lockstep, report(0, 1, 100, final=True), tick, step=0)
+    with pytest.raises(RunFailedError, match="two final reports of step 0 from robot 1"):
+        arrive(lockstep, report(0, 1, 100, final=True, v=0.4), tick, step=0)
+    realtime = world_of()
+    realtime.reports, realtime.received, realtime.refined = {}, {}, set()
+    arrive(realtime, report(0, 1, 100, final=True), tick, step=0)
+    arrive(realtime, report(0, 1, 100, final=True, v=0.4), tick, step=0)
+    assert realtime.drops.bad == 1 and realtime.reports[1].input[0] == pytest.approx(0.1)

@@ -281,6 +281,11 @@ class Mailbox:
                 )
                 got = self.state_msgs.setdefault(msg.k, {})
                 if sender in got:
+                    if self.options.mode == "lockstep":  # a second world on the run's keys
+                        raise RunFailedError(
+                            f"two states of step {msg.k} for robot {sender}: is another "
+                            f"process publishing on {self.keys.state(sender)}?"
+                        )
                     raise WireError(f"a second state for step {msg.k}")
                 got[sender] = msg
                 self.known_states[sender] = msg.state

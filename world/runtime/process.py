@@ -301,6 +301,11 @@ class World:
         try:
             report = decode_report(value, robot=robot, limits=self.limits, step=step)
             if earlier is not None and earlier.final:
+                if self.mode == "lockstep":  # a second sender on a robot's key bends the run
+                    raise RunFailedError(
+                        f"two final reports of step {step} from robot {robot}: is another "
+                        f"process publishing on {source}?"
+                    )
                 raise WireError(f"a second report for step {step}")
             if deadline is not None and received_s > deadline:
                 raise StaleStepError(
