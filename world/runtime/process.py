@@ -179,7 +179,9 @@ class World:
             self._idle_until(due, step=k)  # late reports of k - 1: counted, dropped
             self.loop.world_rows["tick_late_s"][k] = max(0.0, time.perf_counter() - due)
             deadline = tick + self.scenario.run.dt_s
-        if not self.presence.alive:  # every robot gone: no run goes on without its robots
+        while (event := self.inbox.poll()) is not None:  # who is here now, before the roster
+            self._handle(event, step=k)
+        if not self.presence.ready:  # every robot gone: no run goes on without its robots
             self._wait_for_a_robot(k)
         self._step_begins(k)
         self.roster = np.array([j in self.presence.ready for j in range(self.scenario.robot_count)])
