@@ -23,7 +23,7 @@ import zenoh
 
 from agents.inprocess import run_inprocess
 from scripts.cli import check_duration
-from scripts.distributed import free_port
+from scripts.network import free_port
 from world.model.record import RunRecord
 from world.model.scenario import Scenario
 from world.model.scenario_file import default_scenario, with_overrides

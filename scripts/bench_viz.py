@@ -31,7 +31,7 @@ import rerun_cli
 from agents.inprocess import run_inprocess
 from scripts.cli import check_duration
 from scripts.compare_records import differing_fields
-from scripts.distributed import free_port
+from scripts.network import free_port
 from viz.live import LoggerProcess
 from viz.options import VizOptions
 from viz.sinks import windowless_viewer

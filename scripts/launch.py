@@ -19,12 +19,8 @@ from scripts.cli import (
     add_scenario_arguments,
     scenario_from_args,
 )
-from scripts.distributed import (
-    STARTUP_PER_ROBOT_S,
-    STARTUP_TIMEOUT_S,
-    Network,
-    run_distributed,
-)
+from scripts.distributed import STARTUP_PER_ROBOT_S, STARTUP_TIMEOUT_S, run_distributed
+from scripts.network import Network
 from scripts.summary import files_lines, summary
 from viz.options import VizOptions, VizOptionsError, add_viz_arguments
 from viz.options import viz_options_from_args as parse_viz_options

@@ -1,0 +1,155 @@
+"""How a distributed run's processes meet: the network each child is given, the launcher's own
+session, and a free loopback port."""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import socket
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import zenoh
+
+from world.runtime.cli import DEFAULT_LEASE_S
+from world.runtime.keys import KeySpace
+from world.runtime.members import (
+    LAUNCHER,
+    VIEWER,
+    WORLD,
+    SecurityError,
+    check_member,
+    load_member,
+    robot_member,
+)
+from world.runtime.secure_config import (
+    check_user_file,
+    client_settings,
+    tls_endpoints,
+    zenoh_config,
+)
+from world.runtime.session import StopFlag, check_endpoint, session_settings
+
+if TYPE_CHECKING:
+    from scripts.distributed import Children
+
+# Peers link to every other peer (gossip): past this many agents, a run with no network
+# option meets at a router instead (docs/decisions.md, "A router past 24 robots").
+PEER_MESH_MAX_ROBOTS = 24
+
+
+@dataclass(frozen=True)
+class Network:
+    """How the run's processes meet: their network options and the launcher's own session."""
+
+    world: tuple[str, ...]
+    agent: tuple[str, ...]
+    mode: str
+    endpoint: str
+    lease_s: float = DEFAULT_LEASE_S
+    credentials: Path | None = None  # a prepared run's folder: each child gets its member's
+    zenoh_config: Path | None = None  # the user's Zenoh file, passed to every child
+
+    def member_argv(self, member: str) -> list[str]:
+        """The options that tell a child which member it is (none for an open run)."""
+        out = []
+        if self.credentials is not None:
+            out += ["--credentials", str(self.credentials / member)]
+        if self.zenoh_config is not None:
+            out += ["--zenoh-config", str(self.zenoh_config)]
+        return out
+
+    @classmethod
+    def from_args(
+        cls, args: argparse.Namespace, *, robots: int, lease_s: float = DEFAULT_LEASE_S
+    ) -> Network:
+        """From --router, --connect or --listen; with none of them, a peer mesh on loopback, or
+        past PEER_MESH_MAX_ROBOTS robots a router the world opens on loopback."""
+        zcfg = getattr(args, "zenoh_config", None)
+        if zcfg is not None:
+            check_user_file(zcfg)
+            zcfg = zcfg.resolve()
+        credentials = getattr(args, "credentials", None)
+        if credentials is not None:
+            if args.connect is None:
+                raise SecurityError(
+                    "--credentials: the run's members join its router: start python -m "
+                    "world.router --credentials DIR/router --listen tls/HOST:PORT, then give "
+                    "--connect tls/HOST:PORT (not --router or --listen)"
+                )
+            ep = tls_endpoints([args.connect], "--connect")[0]
+            net = ("--connect", ep)
+            return cls(net, net, "client", ep, lease_s, credentials.resolve(), zcfg)
+        router = args.router
+        no_network = args.router is None and args.connect is None and args.listen is None
+        if no_network and robots > PEER_MESH_MAX_ROBOTS:
+            router = f"tcp/127.0.0.1:{free_port()}"
+            print(
+                f"note: {robots} robots: every process joins a router at {router} (a peer "
+                f"mesh of more than {PEER_MESH_MAX_ROBOTS} agents is slow to form and to close)",
+                file=sys.stderr,
+            )
+        if router is not None:
+            ep = check_endpoint(router)
+            return cls(("--router", ep), ("--connect", ep), "client", ep, lease_s, None, zcfg)
+        if args.connect is not None:
+            ep = check_endpoint(args.connect)
+            return cls(("--connect", ep), ("--connect", ep), "client", ep, lease_s, None, zcfg)
+        ep = check_endpoint(args.listen or f"tcp/127.0.0.1:{free_port()}")
+        return cls(("--listen", ep), ("--peer", ep), "peer", ep, lease_s, None, zcfg)
+
+    def launcher_config(self, connect_timeout_s: float) -> zenoh.Config:
+        if self.credentials is not None:
+            member = load_member(self.credentials / LAUNCHER)
+            settings = client_settings(
+                member, [self.endpoint], connect_timeout_s=connect_timeout_s, lease_s=self.lease_s
+            )
+        elif self.mode == "client":
+            settings = session_settings(
+                mode="client",
+                connect=[self.endpoint],
+                connect_timeout_s=connect_timeout_s,
+                lease_s=self.lease_s,
+            )
+        else:
+            settings = session_settings(mode="peer", connect=[self.endpoint], lease_s=self.lease_s)
+        return zenoh_config(settings, self.zenoh_config)
+
+    def check_members(self, robots: int, keys: KeySpace, viewer: bool) -> None:
+        """Every member folder this run's children need is there, and of this run."""
+        if self.credentials is None:
+            return
+        members = [WORLD, LAUNCHER, *(robot_member(j) for j in range(robots))]
+        for name in members + ([VIEWER] if viewer else []):
+            check_member(load_member(self.credentials / name), name, keys.run_id, keys.prefix)
+
+
+def free_port() -> int:
+    """A loopback TCP port free right now (the world binds it a moment later)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+@contextlib.contextmanager
+def launcher_session(
+    network: Network, children: Children, stop: StopFlag, deadline: float
+) -> Iterator[zenoh.Session | None]:
+    """The launcher's own session; None if a child died or a signal came first."""
+    session = None
+    while session is None:
+        try:
+            # Short tries, so that a dead child or a signal is noticed while a router comes up.
+            session = zenoh.open(network.launcher_config(connect_timeout_s=0.5))
+        except zenoh.ZError:
+            if stop or children.exited() or time.perf_counter() > deadline:
+                break
+    try:
+        yield session
+    finally:
+        if session is not None:
+            session.close()
