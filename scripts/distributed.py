@@ -225,13 +225,18 @@ class Supervisor:
             entities = self._subscribe(session) if session is not None else []
             try:
                 code = self._until_the_world_ends()
+                if code == EXIT_STOPPED:
+                    # Stop the children before this session closes: closing it first waits on
+                    # links to peers that are frozen or leaving.
+                    self.progress.close()
+                    return _stopped(self.children, out, self.stop)
             finally:
                 for entity in entities:
                     entity.undeclare()
         end = time.perf_counter()
         self.progress.close()
         if code is not None:
-            return _stopped(self.children, out, self.stop) if code == EXIT_STOPPED else code
+            return code
         return self._after_the_end(end, out, mode)
 
     def _subscribe(self, session: zenoh.Session) -> list:
