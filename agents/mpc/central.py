@@ -25,20 +25,17 @@ over Zenoh. CasADi comes with `pip install -e '.[optimum]'`.
 from __future__ import annotations
 
 import functools
-import time
 
 import numpy as np
 
 from agents.mpc.problem import (
     Neighbourhood,
     StepProblem,
-    finish_step,
     neighbourhood,
     plan_costs,
 )
-from agents.mpc.solver import Exchange, StepTiming, StopEarly, shifted_plan
+from agents.mpc.solver import OneShotSearch, StopEarly, shifted_plan
 from world.model.scenario import Scenario
-from world.model.steps import StepResult
 
 IPOPT_TOL = 1e-8
 MAX_ITER = 500
@@ -185,52 +182,14 @@ def _stats_iterations(solver) -> int:
         return -1
 
 
-class _OneShot:
-    """A search that is complete after one run: stop_early is not asked, there is nothing to
-    resume (as the SQP baseline)."""
+class _WarmStarted(OneShotSearch):
+    """The references open from the shifted previous plans, or at step 0 from v_max / 2."""
 
-    def __init__(self, scenario: Scenario, problem: StepProblem, previous_plans: np.ndarray,
-                 exchange: Exchange, timing: StepTiming | None) -> None:  # fmt: skip
-        self.started = time.perf_counter()
-        self.scenario, self.problem, self.exchange, self.timing = (
-            scenario,
-            problem,
-            exchange,
-            timing,
-        )
-        self.opening = opening_plans(problem, previous_plans)
-        self.nbr_plans = exchange(0, self.opening)
-        batch = len(self.opening)
-        self.plans = self.opening.copy()
-        self.iterations = np.zeros(batch, dtype=np.int64)
-        self.converged = np.zeros(batch, dtype=bool)
-        self.solved = False
-
-    @property
-    def generations(self) -> int:
-        return int(self.iterations.max(initial=0))
-
-    @property
-    def complete(self) -> bool:
-        return self.solved
-
-    def result(self) -> StepResult:
-        history = np.full((len(self.plans), self.scenario.ccpso.generations), np.nan)
-        result = finish_step(
-            self.problem,
-            self.plans.copy(),
-            self.opening,
-            self.nbr_plans,
-            self.iterations.copy(),
-            self.converged.copy(),
-            history,
-        )
-        if self.timing is not None:
-            self.timing.compute_s = time.perf_counter() - self.started
-        return result
+    def opening_plans(self, previous_plans: np.ndarray) -> np.ndarray:
+        return opening_plans(self.problem, previous_plans)
 
 
-class CentralSearch(_OneShot):
+class CentralSearch(_WarmStarted):
     """The joint NMPC as a StepSolver: every robot of the scenario in one batch (in-process
     only); `repaired` reports IPOPT's success, `generations` its iterations."""
 
@@ -401,7 +360,7 @@ def robot_cost_function(problem: StepProblem, nbh: Neighbourhood, b: int):
     return evaluate
 
 
-class ExactSearch(_OneShot):
+class ExactSearch(_WarmStarted):
     """The exact distributed reference as a StepSolver: each robot of the batch solves (6)
     exactly (IPOPT, e_jy(t_k + T) = 0) against its neighbours' plans, in `exchanges` Jacobi
     rounds (round l against the plans of round l - 1; round 0 the shifted previous plans). In

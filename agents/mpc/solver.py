@@ -10,13 +10,14 @@ waits for the neighbours).
 from __future__ import annotations
 
 import importlib
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
 
-from agents.mpc.problem import StepProblem
+from agents.mpc.problem import StepProblem, finish_step
 from world.model.scenario import Scenario
 from world.model.steps import StepResult
 
@@ -106,6 +107,59 @@ def solve_step(
     )
     search.run(stop_early)
     return search.result()
+
+
+class OneShotSearch:
+    """The base of a search that is complete after one `run` (stop_early is not asked, there is
+    nothing to resume): the SQP baseline and the CasADi references. The constructor makes the
+    opening exchange; a subclass's `run` sets plans (B, N, 2), iterations, converged (B,) and
+    history (B, L) (NaN where it has none), exchanges its answer, and sets solved."""
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        problem: StepProblem,
+        previous_plans: np.ndarray,
+        exchange: Exchange,
+        timing: StepTiming | None,
+    ) -> None:
+        self.started = time.perf_counter()
+        self.scenario, self.problem = scenario, problem
+        self.exchange, self.timing = exchange, timing
+        self.opening = self.opening_plans(previous_plans)
+        self.nbr_plans = exchange(0, self.opening)
+        batch = len(self.opening)
+        self.plans = self.opening.copy()
+        self.iterations = np.zeros(batch, dtype=np.int64)
+        self.converged = np.zeros(batch, dtype=bool)
+        self.history = np.full((batch, scenario.ccpso.generations), np.nan)
+        self.solved = False
+
+    def opening_plans(self, previous_plans: np.ndarray) -> np.ndarray:
+        """Round 0's plans: the previous plans shifted by one step."""
+        return shifted_plan(previous_plans)
+
+    @property
+    def generations(self) -> int:
+        return int(self.iterations.max(initial=0))
+
+    @property
+    def complete(self) -> bool:
+        return self.solved
+
+    def result(self) -> StepResult:
+        result = finish_step(
+            self.problem,
+            self.plans.copy(),
+            self.opening,
+            self.nbr_plans,
+            self.iterations.copy(),
+            self.converged.copy(),
+            self.history.copy(),
+        )
+        if self.timing is not None:
+            self.timing.compute_s = time.perf_counter() - self.started
+        return result
 
 
 def shifted_plan(plan: np.ndarray) -> np.ndarray:

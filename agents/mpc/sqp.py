@@ -6,7 +6,6 @@ import contextlib
 import ctypes
 import dataclasses
 import functools
-import time
 import warnings
 from collections.abc import Callable, Iterator
 
@@ -15,10 +14,9 @@ from numba import njit
 from scipy.optimize import minimize
 
 from agents.mpc.kernels import rollout_plan, wrap_scalar
-from agents.mpc.problem import Neighbourhood, StepProblem, finish_step, neighbourhood
-from agents.mpc.solver import Exchange, StepTiming, StopEarly, shifted_plan
+from agents.mpc.problem import Neighbourhood, StepProblem, neighbourhood
+from agents.mpc.solver import Exchange, OneShotSearch, StepTiming, StopEarly
 from world.model.scenario import Scenario
-from world.model.steps import StepResult
 
 # A step's time is bounded by the iteration count (docs/decisions.md, "The SQP baseline").
 MAX_ITERATIONS = 100
@@ -40,7 +38,7 @@ class RobotSolve:
     cost_history: np.ndarray
 
 
-class SqpSearch:
+class SqpSearch(OneShotSearch):
     """The SQP baseline as a StepSolver: every robot of the batch solves problem (6) with SLSQP
     against its neighbours' opening plans (their shifted previous plans, exchange 0), warm-started
     from its own; the solutions are exchanged once (exchange 1) and judged against them. It runs
@@ -63,25 +61,8 @@ class SqpSearch:
         *,
         max_iterations: int = MAX_ITERATIONS,
     ) -> None:
-        self.started = time.perf_counter()
-        self.problem, self.exchange, self.timing = problem, exchange, timing
         self.max_iterations = max_iterations
-        self.opening = shifted_plan(previous_plans)
-        self.nbr_plans = exchange(0, self.opening)
-        batch = len(self.opening)
-        self.plans = self.opening.copy()
-        self.iterations = np.zeros(batch, dtype=np.int64)
-        self.repaired = np.zeros(batch, dtype=bool)
-        self.history = np.full((batch, scenario.ccpso.generations), np.nan)
-        self.solved = False
-
-    @property
-    def generations(self) -> int:
-        return int(self.iterations.max(initial=0))
-
-    @property
-    def complete(self) -> bool:
-        return self.solved
+        super().__init__(scenario, problem, previous_plans, exchange, timing)
 
     def run(self, stop_early: StopEarly | None = None) -> None:
         if self.solved:
@@ -98,25 +79,11 @@ class SqpSearch:
                 )
                 self.plans[b] = solved.plan
                 self.iterations[b] = solved.iterations
-                self.repaired[b] = solved.residual <= FEASIBLE_TOL
+                self.converged[b] = solved.residual <= FEASIBLE_TOL
                 count = min(width, len(solved.cost_history))
                 self.history[b, :count] = solved.cost_history[:count]
         self.nbr_plans = self.exchange(1, self.plans)
         self.solved = True
-
-    def result(self) -> StepResult:
-        result = finish_step(
-            self.problem,
-            self.plans.copy(),
-            self.opening,
-            self.nbr_plans,
-            self.iterations.copy(),
-            self.repaired.copy(),
-            self.history.copy(),
-        )
-        if self.timing is not None:
-            self.timing.compute_s = time.perf_counter() - self.started
-        return result
 
 
 @contextlib.contextmanager
