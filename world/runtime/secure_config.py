@@ -127,7 +127,7 @@ def client_settings(
                     "root_ca_certificate": str(member.ca_certificate),
                     "connect_certificate": str(member.certificate),
                     "connect_private_key": str(member.private_key),
-                    # without it the client does not present its certificate (measured)
+                    # without it the client does not present its certificate
                     "enable_mtls": True,
                     "verify_name_on_connect": verify_name,
                 },
