@@ -18,12 +18,27 @@ class Case:
 
 
 _CCPSO = {"mpc.optimizer": "ccpso", "ccpso.repair": True}
+_PAPER = {**_CCPSO, "ccpso.polish_generations": 0}
 CASES: dict[str, Case] = {
-    "ccpso": Case("CCPSO-MPC with repair (scenario's CCPSO settings)", _CCPSO),
+    "ccpso": Case("CCPSO-MPC with repair and the polish (scenario's CCPSO settings)", _CCPSO),
+    "ccpso-paper": Case("CCPSO-MPC with repair, the paper's (no polish)", _PAPER),
     "ccpso-norepair": Case(
-        "CCPSO-MPC without repair", {"mpc.optimizer": "ccpso", "ccpso.repair": False}
+        "CCPSO-MPC with the polish, without repair", {**_CCPSO, "ccpso.repair": False}
+    ),
+    "ccpso-paper-norepair": Case(
+        "CCPSO-MPC without repair, the paper's (no polish)", {**_PAPER, "ccpso.repair": False}
     ),
     "sqp": Case("SQP-MPC (SLSQP, plans exchanged once per step)", {"mpc.optimizer": "sqp"}),
+    "sqp-2": Case(
+        "SQP-MPC, two Jacobi exchanges per step", {"mpc.optimizer": "sqp", "mpc.sqp_exchanges": 2}
+    ),
+    "central": Case(
+        "centralised NMPC, e_jy(t_k + T) = 0 for every robot (CasADi, IPOPT)",
+        {"mpc.optimizer": "central"},
+    ),
+    "exact": Case(
+        "exact best responses (IPOPT), two exchanges per step", {"mpc.optimizer": "exact"}
+    ),
     "ccpso-warm": Case(
         "CCPSO, warm start from the shifted plan", {**_CCPSO, "ccpso.warm_start": True}
     ),
@@ -40,10 +55,25 @@ CASES: dict[str, Case] = {
         for clamp in (0.1, 0.2, 0.5, 1.0)
     },
 }
-DEFAULT_CASES = ("ccpso", "ccpso-norepair", "sqp")
+DEFAULT_CASES = ("ccpso", "ccpso-paper", "ccpso-norepair", "sqp")
+# The references need the optional CasADi extra (pip install -e '.[optimum]').
+REFERENCE_CASES = ("central", "exact")
 # Figures: (without repair, with repair) for Figs. 3 and 4, (proposed, baseline) for Fig. 5.
 REPAIR_PAIR = ("ccpso-norepair", "ccpso")
+# Fig. 5 draws CCPSO-MPC against SQP-MPC, with whichever of the others ran beside them.
 SQP_PAIR = ("ccpso", "sqp")
+FIG5_CASES = ("ccpso", "ccpso-paper", "sqp", "sqp-2", "exact", "central")
+# Short names for the figures' legends.
+LABELS = {
+    "ccpso": "CCPSO-MPC, repair and polish",
+    "ccpso-paper": "CCPSO-MPC, the paper's",
+    "ccpso-norepair": "CCPSO-MPC without repair",
+    "ccpso-paper-norepair": "CCPSO-MPC without repair, the paper's",
+    "sqp": "SQP-MPC",
+    "sqp-2": "SQP-MPC, 2 exchanges",
+    "central": "centralised optimum",
+    "exact": "exact best responses, 2 exchanges",
+}
 
 
 def case_scenario(base: Scenario, case: str, seed: int) -> Scenario:

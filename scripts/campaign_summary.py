@@ -13,10 +13,11 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from scripts.campaign_cases import CASES, REPAIR_PAIR, SQP_PAIR
+from scripts.campaign_cases import CASES, FIG5_CASES, LABELS, REPAIR_PAIR, SQP_PAIR
 from world.model.convergence import (
     THRESHOLD,
     judge_run,
+    judge_settling,
     scenario_reach_times,
     scenario_settled_max,
     scenario_windows,
@@ -34,6 +35,10 @@ class RunTimes(Protocol):
 def run_row(case: str, record: RunRecord, done: RunTimes | None) -> dict[str, Any]:
     scenario = record.resolved_scenario()
     judged = judge_run(scenario, record.error)
+    still = judge_settling(
+        scenario, record.error, record.input_change_v_mps, record.input_change_omega_radps
+    )
+    gaps = record.nash_gap[np.isfinite(record.nash_gap)]
     return {
         "case": case,
         "seed": scenario.run.seed,
@@ -42,6 +47,13 @@ def run_row(case: str, record: RunRecord, done: RunTimes | None) -> dict[str, An
         "window_mean": judged.mean,
         "window_max": judged.max,
         "final_error": float(record.error[-1]),
+        # issue 17's bar: e(t) <= 0.005 and the inputs still, in every judged window
+        "settled": still.settled,
+        "settle_error_max": float(np.nanmax(still.error_max)),
+        "v_change_max": float(np.nanmax(still.v_change)),
+        "omega_change_max": float(np.nanmax(still.omega_change)),
+        "min_distance_m": float(np.nanmin(record.min_distance_m, initial=np.inf)),
+        "nash_gap_mean": float(gaps.mean()) if gaps.size else None,
         "reach_s": [  # None: never reached (JSON has no NaN)
             float(v) if math.isfinite(v) else None
             for v in scenario_reach_times(scenario, record.error)
@@ -83,6 +95,12 @@ def case_summary(
         "settled_max": [
             _nanmax(v) for v in zip(*(row["settled_max"] for row in rows), strict=True)
         ],
+        "settled": sum(row["settled"] for row in rows),
+        "settle_error_max": float(np.max([row["settle_error_max"] for row in rows])),
+        "v_change_max": float(np.max([row["v_change_max"] for row in rows])),
+        "omega_change_max": float(np.max([row["omega_change_max"] for row in rows])),
+        "min_distance_m": float(np.min([row["min_distance_m"] for row in rows])),
+        "nash_gap_mean": _nanmean([row["nash_gap_mean"] for row in rows]),
         "window_mean": float(np.mean([row["window_mean"] for row in rows])),
         "window_max": float(np.max([row["window_max"] for row in rows])),
         "final_error_mean": float(np.mean([row["final_error"] for row in rows])),
@@ -113,6 +131,12 @@ CSV_FIELDS = (
     "E_T_max",
     "converged",
     "held",
+    "settled",
+    "settle_error_max",
+    "v_change_max",
+    "omega_change_max",
+    "min_distance_m",
+    "nash_gap_mean",
     "settled_max",
     "window_mean",
     "window_max",
@@ -168,11 +192,7 @@ def write_figures(out: Path, records: dict[str, list[RunRecord]]) -> list[Path]:
     def errors(case: str) -> tuple[np.ndarray, np.ndarray]:
         return records[case][0].t, np.stack([r.error for r in records[case]])
 
-    label = {
-        "ccpso": "CCPSO-MPC with repair",
-        "ccpso-norepair": "CCPSO-MPC without repair",
-        "sqp": "SQP-MPC",
-    }
+    label = {**LABELS, **{c: c for c in records if c not in LABELS}}
     written = []
     if all(c in records for c in REPAIR_PAIR):
         path = folder / "fig3_trajectories.png"
@@ -194,7 +214,7 @@ def write_figures(out: Path, records: dict[str, list[RunRecord]]) -> list[Path]:
     if all(c in records for c in SQP_PAIR):
         path = folder / "fig5_ccpso_vs_sqp.png"
         figures.error_comparison_figure(
-            [(label[c], *errors(c)) for c in SQP_PAIR],
+            [(label[c], *errors(c)) for c in FIG5_CASES if c in records],
             path,
             title="CCPSO-MPC versus SQP-MPC",
             windows=windows,
@@ -234,8 +254,8 @@ def format_table(cases: list[dict[str, Any]]) -> str:
     """The summary as a fixed-width table for the terminal."""
     header = (
         f"{'case':<16} {'runs':>4} {'E_T mean':>9} {'std':>7} {'min':>7} {'max':>7} "
-        f"{'conv':>5} {'held':>5} {'win mean':>9} {'win max':>8} {'reach s':>11} {'ms/step':>8} "
-        f"{'p99 ms':>7}"
+        f"{'conv':>5} {'held':>5} {'settled':>7} {'|dw| max':>8} {'|dv| max':>8} "
+        f"{'win mean':>9} {'win max':>8} {'reach s':>11} {'ms/step':>8} {'p99 ms':>7}"
     )
     lines = [header]
     for c in cases:
@@ -243,7 +263,8 @@ def format_table(cases: list[dict[str, Any]]) -> str:
         lines.append(
             f"{c['case']:<16} {c['runs']:>4} {c['E_T_mean']:>9.4f} {c['E_T_std']:>7.4f} "
             f"{c['E_T_min']:>7.4f} {c['E_T_max']:>7.4f} {c['converged']:>2}/{c['runs']:<2} "
-            f"{c['held']:>2}/{c['runs']:<2} "
+            f"{c['held']:>2}/{c['runs']:<2} {c['settled']:>4}/{c['runs']:<2} "
+            f"{c['omega_change_max']:>8.4f} {c['v_change_max']:>8.4f} "
             f"{c['window_mean']:>9.4f} {c['window_max']:>8.4f} {reach:>11} "
             f"{c['compute_ms_mean']:>8.2f} {c['compute_ms_p99']:>7.2f}"
         )

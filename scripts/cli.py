@@ -46,7 +46,19 @@ def add_scenario_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--seed", type=int, help="override run.seed")
     group.add_argument("--duration", type=float, help="override run.duration_s (seconds)")
     group.add_argument("--no-repair", action="store_true", help="override ccpso.repair = false")
+    group.add_argument(
+        "--no-polish",
+        action="store_true",
+        help="the paper's CCPSO as published: override ccpso.polish_generations = 0",
+    )
     group.add_argument("--optimizer", choices=OPTIMIZERS, help="override mpc.optimizer")
+    group.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="TABLE.KEY=VALUE",
+        help="override any scenario key, VALUE in TOML (e.g. --set mpc.nash_gap=true); repeatable",
+    )
 
 
 def scenario_from_args(args: argparse.Namespace) -> Scenario:
@@ -64,6 +76,7 @@ def scenario_from_args(args: argparse.Namespace) -> Scenario:
             duration_s=args.duration,
             repair=False if args.no_repair else None,
             optimizer=args.optimizer,
+            settings=[*(["ccpso.polish_generations=0"] if args.no_polish else []), *args.set],
         )
     except ScenarioError as exc:
         fail(str(exc))

@@ -125,8 +125,8 @@ def _writable(out: Path) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    if args.optimizer is not None or args.no_repair:
-        fail("--optimizer, --no-repair: the cases set these; choose with --cases")
+    if args.optimizer is not None or args.no_repair or args.no_polish:
+        fail("--optimizer, --no-repair, --no-polish: the cases set these; choose with --cases")
     cases = _cases(args.cases)
     runs = _positive_int(args.runs, "--runs")
     workers = _positive_int(args.workers, "--workers")

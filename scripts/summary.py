@@ -12,6 +12,12 @@ from pathlib import Path
 
 import numpy as np
 
+from world.model.convergence import (
+    SETTLED_ERROR,
+    SETTLED_OMEGA_CHANGE_RADPS,
+    SETTLED_V_CHANGE_MPS,
+    judge_settling,
+)
 from world.model.record import RunRecord
 from world.model.scenario import Scenario
 from world.runtime.host_cpu import describe_shares, step_shares_percent
@@ -66,8 +72,34 @@ def _core_lines(scenario: Scenario, record: RunRecord, wall_s: float) -> list[st
         f"e(t_f)        {record.error[-1]:.4f}",
         f"max e(t), last 5 s  {last_5_s.max():.4f}",
         f"plans repaired      {100 * record.repaired.mean():.1f} %",
+        *settling_lines(scenario, record),
         f"wall time     {wall_s:.2f} s (real-time factor {sim_s / max(wall_s, 1e-9):.2f}x)",
     ]
+
+
+def settling_lines(scenario: Scenario, record: RunRecord) -> list[str]:
+    """Settled or not (the judged windows' e(t) and input changes against their bars), how
+    close two robots came, and the Nash gap when the run computed it."""
+    still = judge_settling(
+        scenario, record.error, record.input_change_v_mps, record.input_change_omega_radps
+    )
+    lines = [
+        f"settled       {'yes' if still.settled else 'no'}: in the judged windows e(t) max "
+        f"{np.nanmax(still.error_max):.2g} (bar {SETTLED_ERROR:g}), mean |dv| "
+        f"{np.nanmax(still.v_change):.2g} m/s ({SETTLED_V_CHANGE_MPS:g}), mean |dw| "
+        f"{np.nanmax(still.omega_change):.2g} rad/s ({SETTLED_OMEGA_CHANGE_RADPS:g})"
+    ]
+    distance = record.min_distance_m
+    if np.isfinite(distance).any():
+        k = int(np.nanargmin(distance))
+        lines.append(
+            f"min distance  {distance[k]:.3f} m between two robots (t = "
+            f"{k * scenario.run.dt_s:.1f} s)"
+        )
+    gaps = record.nash_gap[np.isfinite(record.nash_gap)]
+    if gaps.size:
+        lines.append(f"Nash gap      mean {gaps.mean():.2g}, max {gaps.max():.2g} per robot-step")
+    return lines
 
 
 def _lockstep_lines(record: RunRecord) -> list[str]:

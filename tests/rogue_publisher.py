@@ -82,6 +82,7 @@ def garbage(kind: str, robot: int, scenario: Scenario, rng: np.random.Generator)
             opening_residual=0.0,
             generations=1,
             cost=0.0,
+            nash_gap=float("nan"),
             cost_history=np.zeros(1),
             compute_s=0.0,
         )

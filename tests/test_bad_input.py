@@ -30,6 +30,11 @@ def one_error_line(processes: Processes, *argv: str) -> str:
         (["--lease", "nan"], "--lease: must be in [0.1, 600] seconds, got nan"),
         (["--delay-s", "nan"], "faults.delay_s: must be finite and >= 0, got nan"),
         (["--margin", "nan"], "--margin: must be in [0, 10)"),
+        (["--set", "polish=3"], "--set polish=3: give table.key=VALUE"),
+        (["--set", "mpc.nash_gap=yes"], "'yes' is not a TOML value"),
+        (["--set", "ccpso.polish_iterations=0"], "ccpso.polish_iterations: must be in [1, 1000]"),
+        (["--set", "mpc.sqp_exchanges=101"], "mpc.sqp_exchanges: must be in [1, 100]"),
+        (["--set", "ccpso.polish=1"], "ccpso.polish: unknown key"),
     ],
 )
 def test_launcher_flags(processes: Processes, args: list[str], message: str) -> None:

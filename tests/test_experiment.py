@@ -139,7 +139,7 @@ def test_tiny_campaign_summary_is_what_its_records_say(tmp_path: Path) -> None:
         (["--runs", "0"], "--runs: must be a whole number >= 1, got '0'"),
         (["--runs", "many"], "--runs: must be a whole number >= 1, got 'many'"),
         (["--workers", "-1"], "--workers: must be a whole number >= 1"),
-        (["--optimizer", "sqp"], "--optimizer, --no-repair: the cases set these"),
+        (["--optimizer", "sqp"], "--optimizer, --no-repair, --no-polish: the cases set these"),
         (["--duration", "-1"], "run.duration_s: must be > 0"),
         (["--scenario", "/nonexistent/s.toml"], "cannot read scenario file"),
         (["--out", "{file}/sub"], "--out: cannot write to"),
@@ -169,10 +169,14 @@ def test_every_case_sets_what_it_says() -> None:
     assert experiment.case_scenario(base, "ccpso-warm", 0).ccpso.warm_start
     assert not experiment.case_scenario(base, "ccpso-noreeval", 0).ccpso.reevaluate_bests
     assert experiment.case_scenario(base, "ccpso-clamp0.5", 0).ccpso.velocity_clamp == 0.5
+    assert experiment.case_scenario(base, "sqp-2", 0).mpc.sqp_exchanges == 2
+    assert experiment.case_scenario(base, "central", 0).mpc.optimizer == "central"
+    assert experiment.case_scenario(base, "exact", 0).mpc.optimizer == "exact"
     for case in experiment.CASES:
         scenario = experiment.case_scenario(base, case, 0)
-        assert scenario.mpc.optimizer == ("sqp" if case == "sqp" else "ccpso")
-        assert scenario.ccpso.repair == (case != "ccpso-norepair")
+        if scenario.mpc.optimizer == "ccpso":
+            assert scenario.ccpso.repair == ("norepair" not in case)
+            assert (scenario.ccpso.polish_generations == 0) == ("paper" in case)
 
 
 def test_judged_windows_of_the_paper_scenario() -> None:

@@ -102,6 +102,7 @@ def report(k: int, robot: int, generations: int, *, final: bool, v: float = 0.1)
         opening_residual=0.0,
         generations=generations,
         cost=1.0,
+        nash_gap=np.nan,
         cost_history=history,
         compute_s=0.01,
         final=final,

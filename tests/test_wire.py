@@ -59,6 +59,7 @@ def report(**changes: object) -> StepReport:
         "opening_residual": 0.25,
         "generations": 3,
         "cost": 0.125,
+        "nash_gap": np.nan,
         "cost_history": np.array([0.5, 0.25, np.nan]),
         "compute_s": 0.001,
     }
@@ -163,6 +164,7 @@ def test_report_round_trip_is_exact_nan_included() -> None:
     for name in ("k", "robot", "repaired", "terminal_residual", "opening_residual"):
         assert getattr(got, name) == getattr(sent, name)
     assert (got.generations, got.cost, got.compute_s) == (3, 0.125, 0.001)
+    assert np.isnan(got.nash_gap)
     assert (got.deadline_met, got.stale_bests, got.dropped_messages) == (True, 0, 0)
     assert got.final is True
     first = decode_report(encode_report(report(final=False)), robot=1, limits=LIMITS, step=2)
@@ -188,6 +190,9 @@ def test_telemetry_round_trip_keeps_values_and_dtypes() -> None:
         stale_bests=np.array([0, 4, 1]),
         refined=np.array([False, True, True]),
         compute_s=rng.uniform(size=m),
+        nash_gap=np.array([np.nan, 0.0, 1e-9]),
+        input_change_v_mps=rng.uniform(size=m),
+        input_change_omega_radps=rng.uniform(size=m),
     )
     payload = encode_telemetry(sent)
     for got in (decode_telemetry(payload, limits=LIMITS), decode_telemetry(payload)):
@@ -383,6 +388,8 @@ BAD_REPORTS: list[tuple[str, StepReport, str]] = [
     ("plan wrong shape", report(plan=plan()[:5]), "plan: shape"),
     ("negative cost", report(cost=-1.0), "cost: must be"),
     ("NaN cost", report(cost=np.nan), "cost: must be"),
+    ("negative Nash gap", report(nash_gap=-1e-3), "nash_gap: must be"),
+    ("inf Nash gap", report(nash_gap=np.inf), "nash_gap: must be"),
     ("negative history", report(cost_history=np.array([-1.0])), "cost_history"),
     ("inf residual", report(terminal_residual=np.inf), "terminal_residual"),
     ("history too long", report(cost_history=np.zeros(5000)), "exceeds|shape"),
@@ -451,6 +458,9 @@ def _telemetry() -> StepTelemetry:
         stale_bests=np.zeros(m, np.int64),
         refined=np.zeros(m, bool),
         compute_s=np.zeros(m),
+        nash_gap=np.full(m, np.nan),
+        input_change_v_mps=np.zeros(m),
+        input_change_omega_radps=np.zeros(m),
     )
 
 

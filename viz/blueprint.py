@@ -106,6 +106,7 @@ def _plots(scenario: Scenario) -> rrb.Vertical:
         rrb.Tabs(
             series("plots/residual", residuals, e0_lateral, rrb.PlotLegend(visible=False)),
             *(series(plot.path, plot.tab) for plot in rec.FIELD_PLOTS if plot.tab is not None),
+            series(rec.MIN_DISTANCE, "Smallest distance between two robots (m)", None, legend),
             active_tab=0,
         ),
         rrb.Spatial2DView(

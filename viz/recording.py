@@ -17,6 +17,7 @@ import rerun as rr
 
 from viz import style
 from viz.scene import StepScene, graph_edges, step_scene
+from world.model.errors import min_distance
 from world.model.plant import advance_plant
 from world.model.scenario import Scenario
 from world.model.steps import StepTelemetry
@@ -62,6 +63,10 @@ REFINED = "plots/solver/refined"
 UNREPAIRED = "plots/solver/unrepaired"
 COMPUTE_S = "plots/solver/compute_s"
 BEST_COST = "plots/solver/best_cost"
+NASH_GAP = "plots/solver/nash_gap"
+INPUT_CHANGE_V = "plots/inputs/change_v"
+INPUT_CHANGE_OMEGA = "plots/inputs/change_omega"
+MIN_DISTANCE = "plots/formation/min_distance"
 CONVERGENCE = "convergence"
 CONVERGENCE_AXES = "convergence/axes"
 CONVERGENCE_TICKS = "convergence/ticks"
@@ -112,6 +117,9 @@ FIELD_PLOTS: tuple[FieldPlot, ...] = (
     FieldPlot("refined", REFINED, PlotKind.TOTAL_TRUE, "Refined plans applied (total)"),
     FieldPlot("repaired", UNREPAIRED, PlotKind.TOTAL_FALSE, "Plans not repaired (total)"),
     FieldPlot("compute_s", COMPUTE_S, PlotKind.VALUE, "Optimisation wall time (s)"),
+    FieldPlot("input_change_v_mps", INPUT_CHANGE_V, PlotKind.VALUE, "Input change |dv| (m/s)"),
+    FieldPlot("input_change_omega_radps", INPUT_CHANGE_OMEGA, PlotKind.VALUE, "Input change |dw| (rad/s)"),  # noqa: E501
+    FieldPlot("nash_gap", NASH_GAP, PlotKind.VALUE, "Nash gap (mpc.nash_gap)"),
 )
 # fmt: on
 # Live fields drawn by code of their own (besides or instead of a series): field -> entity.
@@ -167,6 +175,7 @@ class RunLogger:
         self._log_targets(scene)
         self._add(ERROR_FORMATION, rr.Scalars, k, t_s, scalars=[scene.error])
         self._add(ERROR_ROBOT, rr.Scalars, k, t_s, scalars=scene.error_robot_q)
+        self._add(MIN_DISTANCE, rr.Scalars, k, t_s, scalars=[min_distance(scene.states)])
         for plot in FIELD_PLOTS:
             values = self._series(plot, np.asarray(getattr(telemetry, plot.field)))
             self._add(plot.path, rr.Scalars, k, t_s, scalars=values)

@@ -83,6 +83,9 @@ def series_styles(count: int) -> dict[str, object]:
     styles: dict[str, object] = {
         rec.ERROR_FORMATION: rr.SeriesLines(colors=[style.ERROR_RGB], names=["e(t)"], widths=[2.0]),
         rec.ERROR_ROBOT: rr.SeriesLines(colors=colors, names=names),
+        rec.MIN_DISTANCE: rr.SeriesLines(
+            colors=[style.ERROR_RGB], names=["min distance between robots (m)"]
+        ),
     }
     for plot in rec.FIELD_PLOTS:
         legend = [f"{name}{plot.legend}" for name in names]

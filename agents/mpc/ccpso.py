@@ -16,7 +16,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from agents.mpc.kernels import KernelSearch, KernelSwarm, generation_batch, rollout_batch
-from agents.mpc.problem import StepProblem, finish_step
+from agents.mpc.polish import polish_batch
+from agents.mpc.problem import StepProblem, finish_step, neighbourhood
 from agents.mpc.solver import Exchange, StepTiming, shifted_plan
 from world.model.scenario import CcpsoConfig, Scenario
 from world.model.steps import StepResult
@@ -154,6 +155,7 @@ class CcpsoSearch:
     ) -> None:
         self.started = time.perf_counter()
         self.config = scenario.ccpso
+        self.nash_gap = scenario.mpc.nash_gap
         self.problem, self.rngs, self.exchange, self.timing = problem, rngs, exchange, timing
         particles, steps = self.config.particles, problem.horizon_steps
         self.opening = shifted_plan(previous_plans)
@@ -187,8 +189,24 @@ class CcpsoSearch:
             run_generation(
                 self.problem, swarm, self.nbr_plans, self.config, pair, self.kernel_search
             )
+            if generation > self.config.generations - self.config.polish_generations:
+                self.polish()
             self.history[:, generation - 1] = swarm.global_cost
             self.nbr_plans = self.exchange(generation, swarm.global_best)
+
+    def polish(self) -> None:
+        """Polish each robot's global best against the neighbours' bests this generation saw:
+        the swarm alone cannot resolve the cost's flat omega directions, and the global bests
+        it exchanges then cycle from step to step (docs/decisions.md)."""
+        nbh = neighbourhood(self.problem, self.nbr_plans)
+        polish_batch(
+            self.problem.kernel_arrays,
+            self.kernel_search,
+            self.swarm.kernel_arrays,
+            nbh.desired,
+            nbh.nbr_theta,
+            self.config.polish_iterations,
+        )
 
     def result(self) -> StepResult:
         """The step's answer so far (copies: resuming the search does not change it)."""
@@ -201,6 +219,7 @@ class CcpsoSearch:
             swarm.generation,
             swarm.global_ok.copy(),
             self.history.copy(),
+            nash_gap=self.nash_gap,
         )
         if self.timing is not None:
             self.timing.compute_s = time.perf_counter() - self.started

@@ -17,6 +17,8 @@ from agents.mpc.kernels import (
     cost_batch,
     neighbourhood_batch,
 )
+from agents.mpc.polish import polish_plan
+from agents.mpc.repair import repair_plans
 from world.model.errors import desired_points, heading_error, rotate_into_robot
 from world.model.scenario import Scenario
 from world.model.steps import StepResult
@@ -261,20 +263,61 @@ def finish_step(
     generations: int | np.ndarray,
     repaired: np.ndarray,
     cost_history: np.ndarray,
+    *,
+    nash_gap: bool = False,
 ) -> StepResult:
     """The step's answer for plan (B, N, 2), judged against the neighbours' final bests.
 
-    generations: the generations run, or (B,) one count per robot (SQP: its iterations)."""
+    generations: the generations run, or (B,) one count per robot (SQP: its iterations);
+    nash_gap: also each robot's Nash gap (else NaN)."""
     nbh: Neighbourhood = neighbourhood(problem, nbr_plans)
     both = np.stack([plan, opening_plan], axis=1)
     residual = np.abs(terminal_lateral_error(problem, nbh, both))
     cost = plan_costs(problem, nbh, plan[:, None])[:, 0]
+    gap = nash_gaps(problem, nbh, plan, cost) if nash_gap else np.full(len(plan), np.nan)
     return StepResult(
         plan=plan,
         cost=cost,
+        nash_gap=gap,
         generations=np.full(len(plan), generations),
         repaired=repaired,
         terminal_residual=residual[:, 0],
         opening_residual=residual[:, 1],
         cost_history=cost_history,
     )
+
+
+# A best response for the Nash gap: far more iterations than a polish inside the search.
+BEST_RESPONSE_ITERATIONS = 100
+
+
+def nash_gaps(
+    problem: StepProblem, nbh: Neighbourhood, plans: np.ndarray, cost: np.ndarray
+) -> np.ndarray:
+    """Each robot's Nash gap (B,): cost (B,) of plans (B, N, 2) minus the cost of a local best
+    response against the same neighbourhood (BEST_RESPONSE_ITERATIONS of the polish from the
+    plan, then the repair), at least 0 (the plan itself is a candidate)."""
+    lower, upper = problem.bounds
+    best = np.array(plans, dtype=float, copy=True)
+    for b in range(len(best)):
+        polish_plan(
+            best[b],
+            problem.state[b],
+            nbh.desired[b],
+            nbh.nbr_theta[b],
+            problem.nbr_weight[b],
+            problem.ref_theta[b],
+            float(problem.mu[b]),
+            float(nbh.gain[b]),
+            problem.q,
+            problem.r,
+            problem.dt_s,
+            lower,
+            upper,
+            BEST_RESPONSE_ITERATIONS,
+        )
+    repaired = repair_plans(
+        problem.state, best[:, None], nbh.desired[:, -1], problem.dt_s, problem.omega_max_radps
+    )
+    best_cost = plan_costs(problem, nbh, repaired.plans)[:, 0]
+    return np.maximum(cost - best_cost, 0.0)

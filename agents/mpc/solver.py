@@ -156,6 +156,7 @@ class OneShotSearch:
             self.iterations.copy(),
             self.converged.copy(),
             self.history.copy(),
+            nash_gap=self.scenario.mpc.nash_gap,
         )
         if self.timing is not None:
             self.timing.compute_s = time.perf_counter() - self.started

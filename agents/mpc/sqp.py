@@ -41,7 +41,8 @@ class RobotSolve:
 class SqpSearch(OneShotSearch):
     """The SQP baseline as a StepSolver: every robot of the batch solves problem (6) with SLSQP
     against its neighbours' opening plans (their shifted previous plans, exchange 0), warm-started
-    from its own; the solutions are exchanged once (exchange 1) and judged against them. It runs
+    from its own; the solutions are exchanged (exchange 1) and, with mpc.sqp_exchanges > 1,
+    solved again against each other's (Jacobi rounds), then judged against the last. It runs
     to convergence in one `run` (stop_early is not asked; there is nothing to resume).
 
     Batch-agnostic: B = M in one process, B = 1 in an agent. generations reports SLSQP
@@ -67,22 +68,28 @@ class SqpSearch(OneShotSearch):
     def run(self, stop_early: StopEarly | None = None) -> None:
         if self.solved:
             return
-        nbh = neighbourhood(self.problem, self.nbr_plans)
         width = self.history.shape[1]
+        filled = np.zeros(len(self.opening), dtype=np.int64)
         with one_blas_thread():
-            for b in range(len(self.opening)):
-                solved = solve_robot(
-                    robot_problem(self.problem, b),
-                    robot_neighbourhood(nbh, b),
-                    self.opening[b],
-                    self.max_iterations,
-                )
-                self.plans[b] = solved.plan
-                self.iterations[b] = solved.iterations
-                self.converged[b] = solved.residual <= FEASIBLE_TOL
-                count = min(width, len(solved.cost_history))
-                self.history[b, :count] = solved.cost_history[:count]
-        self.nbr_plans = self.exchange(1, self.plans)
+            # mpc.sqp_exchanges Jacobi rounds: each robot re-solves from its own last answer
+            # against the neighbours' answers of the round before.
+            for round_ in range(1, self.scenario.mpc.sqp_exchanges + 1):
+                nbh = neighbourhood(self.problem, self.nbr_plans)
+                start = self.opening if round_ == 1 else self.plans.copy()
+                for b in range(len(self.opening)):
+                    solved = solve_robot(
+                        robot_problem(self.problem, b),
+                        robot_neighbourhood(nbh, b),
+                        start[b],
+                        self.max_iterations,
+                    )
+                    self.plans[b] = solved.plan
+                    self.iterations[b] += solved.iterations
+                    self.converged[b] = solved.residual <= FEASIBLE_TOL
+                    count = min(width - filled[b], len(solved.cost_history))
+                    self.history[b, filled[b] : filled[b] + count] = solved.cost_history[:count]
+                    filled[b] += count
+                self.nbr_plans = self.exchange(round_, self.plans)
         self.solved = True
 
 

@@ -132,3 +132,52 @@ def scenario_settled_max(scenario: Scenario, error: np.ndarray) -> np.ndarray:
     starts = [p.start_s for p in scenario.formation if p.start_s < t_s[-1]]
     ends = [min(nxt - horizon_s, t_s[-1]) for nxt in [*starts[1:], t_s[-1] + horizon_s]]
     return settled_max(t_s, error, starts, ends)
+
+
+# Settled (issue 17's bar, stricter than converged): in every judged window e(t) stays below
+# SETTLED_ERROR and the applied inputs hold still on average (no chatter).
+SETTLED_ERROR = 0.005
+SETTLED_V_CHANGE_MPS = 0.01
+SETTLED_OMEGA_CHANGE_RADPS = 0.05
+
+
+@dataclass(frozen=True)
+class Settling:
+    """How still the run was in the judged windows, W of them.
+
+    error_max: (W,) max e(t) over each window's samples (ends included); v_change,
+    omega_change: (W,) mean |v_k - v_(k-1)|, |omega_k - omega_(k-1)| over the robots and the
+    steps with t_k in [start, end) (the input at a window's end already answers what follows);
+    settled: every window within SETTLED_ERROR, SETTLED_V_CHANGE_MPS, SETTLED_OMEGA_CHANGE_RADPS.
+    """
+
+    windows: np.ndarray
+    error_max: np.ndarray
+    v_change: np.ndarray
+    omega_change: np.ndarray
+    settled: bool
+
+
+def judge_settling(
+    scenario: Scenario, error: np.ndarray, v_change: np.ndarray, omega_change: np.ndarray
+) -> Settling:
+    """Judge a run: error (K + 1,) e(t_k); v_change, omega_change (K, M) the record's
+    input_change_v_mps and input_change_omega_radps."""
+    windows = scenario_windows(scenario)
+    dt_s = scenario.run.dt_s
+    t_error = np.arange(len(error)) * dt_s
+    t_input = np.arange(len(v_change)) * dt_s
+    error_max, v_mean, omega_mean = [], [], []
+    for start, end in windows:
+        samples = (t_error >= start - _TIME_SLACK_S) & (t_error <= end + _TIME_SLACK_S)
+        steps = (t_input >= start - _TIME_SLACK_S) & (t_input < end - _TIME_SLACK_S)
+        error_max.append(error[samples].max() if samples.any() else np.nan)
+        v_mean.append(v_change[steps].mean() if steps.any() else np.nan)
+        omega_mean.append(omega_change[steps].mean() if steps.any() else np.nan)
+    error_max, v_mean, omega_mean = np.array(error_max), np.array(v_mean), np.array(omega_mean)
+    settled = bool(
+        np.all(error_max <= SETTLED_ERROR)
+        and np.all(v_mean <= SETTLED_V_CHANGE_MPS)
+        and np.all(omega_mean <= SETTLED_OMEGA_CHANGE_RADPS)
+    )
+    return Settling(windows, error_max, v_mean, omega_mean, settled)

@@ -105,3 +105,17 @@ def performance_index(error_t: np.ndarray, dt_s: float) -> float:
     error_t: (K + 1,) e(t_0..t_K); the last sample closes the run and is not integrated.
     """
     return float(np.sum(error_t[:-1]) * dt_s)
+
+
+def min_distance(states: np.ndarray) -> float:
+    """The smallest distance between two robots' positions, states (M, 3); NaN if M < 2."""
+    if len(states) < 2:
+        return float("nan")
+    if len(states) > 64:  # all pairs grow as M^2; the nearest neighbour of each as M log M
+        from scipy.spatial import cKDTree
+
+        xy = states[:, :2]
+        return float(cKDTree(xy).query(xy, k=2)[0][:, 1].min())
+    gaps = states[:, None, :2] - states[None, :, :2]
+    distance = np.hypot(gaps[..., 0], gaps[..., 1])
+    return float(distance[np.triu_indices(len(states), 1)].min())

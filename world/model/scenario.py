@@ -52,6 +52,8 @@ class MpcConfig:
     q: tuple[float, float, float] = (0.1, 0.1, 0.001)
     r: tuple[float, float] = (0.0, 0.0)
     optimizer: str = "ccpso"
+    nash_gap: bool = False
+    sqp_exchanges: int = 1
 
 
 @dataclass(frozen=True)
@@ -67,6 +69,8 @@ class CcpsoConfig:
     velocity_clamp: float = 0.1
     reevaluate_bests: bool = True
     at_target_m: float = 0.01
+    polish_generations: int = 10
+    polish_iterations: int = 20
 
 
 @dataclass(frozen=True)
@@ -112,6 +116,10 @@ KEY_DOCS: dict[str, str] = {
     '(the joint optimum with e_jy(t_k + T) = 0 for every robot; in one process), `"central-free"` '
     '(without it), `"exact"` or `"exact-1"` (each robot\'s exact best response, two or one '
     "exchanges a step); the last four need `pip install -e '.[optimum]'` (CasADi)",
+    "mpc.sqp_exchanges": "SQP-MPC: Jacobi rounds per step, each robot solving against the "
+    "neighbours' answers of the round before; 1 is the paper's baseline; 1 to 100",
+    "mpc.nash_gap": "each robot also computes its Nash gap every step (the record's "
+    "`nash_gap`; about 1 ms per robot-step here)",
     "ccpso.particles": "swarm size; 1 to 100,000",
     "ccpso.generations": "L, generations per step; 1 to 100,000",
     "ccpso.w_max": "inertia weight at the first generation (17); >= w_min",
@@ -127,6 +135,11 @@ KEY_DOCS: dict[str, str] = {
     "current bests each generation ([decisions](../decisions.md#re-evaluating-stale-bests-on))",
     "ccpso.at_target_m": "a terminal point this close to X_jd meets e_jy = 0 (there the heading "
     "towards X_jd is ill-defined); >= 0 ([decisions](../decisions.md#at-target-tolerance-1-cm))",
+    "ccpso.polish_generations": "after each of the last this many generations, each robot polishes "
+    "its global best (Gauss-Newton SQP on its own problem (6), then the repair) before sending it; "
+    "all of them if there are fewer; 0 is the paper's CCPSO "
+    "([decisions](../decisions.md#a-local-polish-of-the-global-best))",
+    "ccpso.polish_iterations": "at most this many iterations per polish; 1 to 1,000",
     "faults.drop_best_fraction": "seeded fraction of best messages dropped; in [0, 1]",
     "faults.delay_best_fraction": "seeded fraction of best messages delayed; in [0, 1]",
     "faults.delay_s": "their delay; >= 0",
@@ -378,6 +391,8 @@ def check_count(value: int, key: str) -> None:
 
 def check_mpc(mpc: MpcConfig) -> None:
     check_count(mpc.horizon_steps, "mpc.horizon_steps")
+    if not 1 <= mpc.sqp_exchanges <= 100:
+        raise ScenarioError(f"mpc.sqp_exchanges: must be in [1, 100], got {mpc.sqp_exchanges!r}")
     if not all(q > 0 for q in mpc.q):
         raise ScenarioError(f"mpc.q: every weight must be > 0, got {list(mpc.q)!r}")
     if not all(r >= 0 for r in mpc.r):
@@ -400,6 +415,14 @@ def check_ccpso(c: CcpsoConfig) -> None:
         raise ScenarioError(f"ccpso.at_target_m: must be >= 0, got {c.at_target_m!r}")
     if not 0 < c.velocity_clamp <= 1:
         raise ScenarioError(f"ccpso.velocity_clamp: must be in (0, 1], got {c.velocity_clamp!r}")
+    if not 0 <= c.polish_generations <= MAX_COUNT:
+        raise ScenarioError(
+            f"ccpso.polish_generations: must be in [0, {MAX_COUNT}], got {c.polish_generations!r}"
+        )
+    if not 1 <= c.polish_iterations <= 1000:
+        raise ScenarioError(
+            f"ccpso.polish_iterations: must be in [1, 1000], got {c.polish_iterations!r}"
+        )
 
 
 def check_faults(f: FaultConfig) -> None:

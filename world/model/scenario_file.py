@@ -83,6 +83,11 @@ def scenario_from_dict(data: Mapping[str, Any]) -> Scenario:
     check_mpc(mpc)
     check_ccpso(ccpso)
     check_faults(faults)
+    if mpc.sqp_exchanges > ccpso.generations:  # exchanges are numbered like generations
+        raise ScenarioError(
+            f"mpc.sqp_exchanges: at most ccpso.generations = {ccpso.generations}, "
+            f"got {mpc.sqp_exchanges!r}"
+        )
 
     robots = _table(data, "robots")
     _no_unknown(robots, ("initial", "leaders", "neighbors"), "robots.")
@@ -159,9 +164,13 @@ def with_overrides(
     duration_s: float | None = None,
     repair: bool | None = None,
     optimizer: str | None = None,
+    settings: Sequence[str] = (),
 ) -> Scenario:
-    """Command-line overrides, validated like the file."""
+    """Command-line overrides, validated like the file; settings: "table.key=VALUE" strings,
+    VALUE in TOML (e.g. ccpso.polish_generations=0, mpc.nash_gap=true), applied last."""
     data = scenario.to_dict()
+    for setting in settings:
+        _apply_setting(data, setting)
     if seed is not None:
         data["run"]["seed"] = seed
     if duration_s is not None:
@@ -171,6 +180,25 @@ def with_overrides(
     if optimizer is not None:
         data["mpc"]["optimizer"] = optimizer
     return scenario_from_dict(data)
+
+
+def _apply_setting(data: dict[str, Any], setting: str) -> None:
+    dotted, sep, text = setting.partition("=")
+    table, dot, key = dotted.strip().partition(".")
+    if not sep or not dot or table not in CONFIG_TABLES or not key:
+        known = ", ".join(CONFIG_TABLES)
+        raise ScenarioError(
+            f"--set {setting}: give table.key=VALUE with a table of {known}, "
+            "e.g. --set ccpso.polish_generations=0"
+        )
+    try:
+        value = tomllib.loads(f"value = {text.strip()}")["value"]
+    except tomllib.TOMLDecodeError:
+        raise ScenarioError(
+            f"--set {setting}: {text.strip()!r} is not a TOML value (a number, true, false, "
+            '"text" or [a, list])'
+        ) from None
+    data.setdefault(table, {})[key.strip()] = value
 
 
 def _table(data: Mapping[str, Any], key: str) -> Mapping[str, Any]:

@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from world.model.errors import min_distance
 from world.model.plant import advance_plant, aged_plan
 from world.model.scenario import Scenario
 
@@ -44,6 +45,7 @@ class StepField:
     low: float = 0.0
     high: int | str = 1 << 40
     allow_inf: bool = False
+    allow_nan: bool = False
 
     @property
     def numpy_dtype(self) -> np.dtype:
@@ -83,6 +85,16 @@ ROBOT_STEP_FIELDS: tuple[StepField, ...] = (
         "the same for the unrepaired opening plan (the shifted previous plan)",
     ),
     StepField("cost", "<f8", 0.0, SOLVER, "the plan's cost J_j (5)", live=False, allow_inf=True),
+    StepField(
+        "nash_gap",
+        "<f8",
+        NAN,
+        SOLVER,
+        "J_j of the plan minus J_j of a best response (100 polish iterations from the plan, "
+        "repaired) against the neighbours' final plans: what robot j could still gain alone "
+        "(NaN unless mpc.nash_gap)",
+        allow_nan=True,
+    ),
     StepField(
         "cost_history",
         "<f8",
@@ -139,6 +151,20 @@ ROBOT_STEP_FIELDS: tuple[StepField, ...] = (
         live=False,
     ),
     StepField(
+        "input_change_v_mps",
+        "<f8",
+        0.0,
+        WORLD,
+        "|v_k - v_(k-1)| of the applied input (0 at step 0): chatter in the speed",
+    ),
+    StepField(
+        "input_change_omega_radps",
+        "<f8",
+        0.0,
+        WORLD,
+        "|omega_k - omega_(k-1)| of the applied input (0 at step 0): chatter in the steering",
+    ),
+    StepField(
         "input_slack_s",
         "<f8",
         NAN,
@@ -149,8 +175,16 @@ ROBOT_STEP_FIELDS: tuple[StepField, ...] = (
         live=False,
     ),
 )
-# The world's own per-step fields, (K,): how each step went on the machine.
+# The world's own per-step fields, (K,): the formation's and how each step went on the machine.
 WORLD_STEP_FIELDS: tuple[StepField, ...] = (
+    StepField(
+        "min_distance_m",
+        "<f8",
+        NAN,
+        WORLD,
+        "the smallest distance between two robots at t_k (NaN with one robot)",
+        live=False,
+    ),
     StepField(
         "tick_late_s",
         "<f8",
@@ -322,6 +356,11 @@ class ClosedLoop:
             store_row(rows, k, j, report)
             self.last_plan[j] = report.plan
             self.last_step[j] = k
+        previous = self.inputs[k - 1] if k > 0 else self.inputs[k]
+        change = np.abs(self.inputs[k] - previous)
+        rows["input_change_v_mps"][k] = change[:, 0]
+        rows["input_change_omega_radps"][k] = change[:, 1]
+        self.world_rows["min_distance_m"][k] = min_distance(self.states[k])
         self.states[k + 1] = advance_plant(self.scenario, self.states[k], self.inputs[k])
         self.done = k + 1
 

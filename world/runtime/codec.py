@@ -160,10 +160,14 @@ def read_int(msg: dict[str, Any], key: str, lo: int, hi: int) -> int:
     return value
 
 
-def read_float(msg: dict[str, Any], key: str, lo: float, *, allow_inf: bool = False) -> float:
+def read_float(
+    msg: dict[str, Any], key: str, lo: float, *, allow_inf: bool = False, allow_nan: bool = False
+) -> float:
     value = msg[key]
     if type(value) is not float:
         raise WireError(f"{key}: must be a float, got {type(value).__name__}")
+    if allow_nan and math.isnan(value):  # a table field's "not computed"
+        return value
     if math.isnan(value) or (math.isinf(value) and not allow_inf) or value < lo:
         raise WireError(f"{key}: must be {'' if allow_inf else 'finite and '}>= {lo}, got {value}")
     return value

@@ -378,7 +378,7 @@ def _unpack_value(field: StepField, msg: dict[str, Any], limits: Limits) -> Any:
     if field.dtype == "<i8":
         high = max(limits.generations, MAX_HISTORY) if field.high == "generations" else field.high
         return read_int(msg, name, int(field.low), int(high))
-    return read_float(msg, name, field.low, allow_inf=field.allow_inf)
+    return read_float(msg, name, field.low, allow_inf=field.allow_inf, allow_nan=field.allow_nan)
 
 
 # ---------------------------------------------------------------------------------------------
