@@ -54,6 +54,7 @@ def run_row(case: str, record: RunRecord, done: RunTimes | None) -> dict[str, An
         "omega_change_max": float(np.nanmax(still.omega_change)),
         "min_distance_m": float(np.nanmin(record.min_distance_m, initial=np.inf)),
         "nash_gap_mean": float(gaps.mean()) if gaps.size else None,
+        "plan_inconsistency": plan_inconsistency(record.plans),
         "reach_s": [  # None: never reached (JSON has no NaN)
             float(v) if math.isfinite(v) else None
             for v in scenario_reach_times(scenario, record.error)
@@ -65,6 +66,14 @@ def run_row(case: str, record: RunRecord, done: RunTimes | None) -> dict[str, An
         "wall_s": None if done is None else done.wall_s,
         "cpu_s": None if done is None else done.cpu_s,
     }
+
+
+def plan_inconsistency(plans: np.ndarray) -> float:
+    """Mean |omega| of plan_(k+1)[m] - plan_k[m + 1] over robots, steps and m, plans (K, M, N, 2):
+    how far what a robot announced it would do next is from what it then planned."""
+    if len(plans) < 2 or plans.shape[2] < 2:
+        return 0.0
+    return float(np.abs(plans[1:, :, :-1, 1] - plans[:-1, :, 1:, 1]).mean())
 
 
 def case_summary(
@@ -101,6 +110,7 @@ def case_summary(
         "omega_change_max": float(np.max([row["omega_change_max"] for row in rows])),
         "min_distance_m": float(np.min([row["min_distance_m"] for row in rows])),
         "nash_gap_mean": _nanmean([row["nash_gap_mean"] for row in rows]),
+        "plan_inconsistency": float(np.mean([row["plan_inconsistency"] for row in rows])),
         "window_mean": float(np.mean([row["window_mean"] for row in rows])),
         "window_max": float(np.max([row["window_max"] for row in rows])),
         "final_error_mean": float(np.mean([row["final_error"] for row in rows])),
@@ -137,6 +147,7 @@ CSV_FIELDS = (
     "omega_change_max",
     "min_distance_m",
     "nash_gap_mean",
+    "plan_inconsistency",
     "settled_max",
     "window_mean",
     "window_max",

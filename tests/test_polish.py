@@ -129,3 +129,27 @@ def test_a_polished_search_keeps_a_repaired_better_global_best_and_is_determinis
     assert np.all(polished.history[:, 15] <= plain.history[:, 14])
     assert np.sum(polished.history[:, 15] < plain.history[:, 14]) >= 3
     assert np.all(polished.swarm.global_ok)
+
+
+def test_a_stopped_search_answers_polished_and_resumes_as_if_never_stopped() -> None:
+    base = default_scenario()
+    scenario = dataclasses.replace(
+        base, ccpso=dataclasses.replace(base.ccpso, generations=20, polish_generations=5)
+    )
+    states = np.asarray(scenario.initial, dtype=float)
+    problem = step_problem(scenario, 3, states, tuple(range(5)))
+    previous = np.zeros((5, 10, 2))
+    fixed = np.broadcast_to([0.2, 0.0], (5, 2, 10, 2)).copy()
+
+    def search() -> CcpsoSearch:
+        rngs = [robot_rng(0, j) for j in range(5)]
+        return CcpsoSearch(scenario, problem, previous, rngs, lambda number, plans: fixed)
+
+    whole, stopped = search(), search()
+    whole.run()
+    stopped.run(lambda generation: generation > 6)
+    answer = stopped.result()
+    assert np.all(answer.cost <= stopped.swarm.global_cost + 1e-12)
+    assert np.any(answer.cost < stopped.swarm.global_cost)
+    stopped.run()
+    np.testing.assert_array_equal(stopped.result().plan, whole.result().plan)

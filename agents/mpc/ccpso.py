@@ -166,6 +166,8 @@ class CcpsoSearch:
         # R1, R2 of (9b), drawn per generation
         self.pair = np.empty((len(rngs), 2, particles, steps, 2))
         self.kernel_search = kernel_search(problem, self.config)
+        # (generations run, (plan, ok)) of the answer polished at the last early stop
+        self.stop_answer: tuple[int, tuple[np.ndarray, np.ndarray]] | None = None
 
     @property
     def generations(self) -> int:
@@ -179,10 +181,14 @@ class CcpsoSearch:
 
     def run(self, stop_early: Callable[[int], bool] | None = None) -> None:
         """Run generations until all L are done or stop_early(l) says True; it is asked before
-        each generation l >= 2 (the anytime property: every global best is a repaired plan)."""
+        each generation l >= 2 (the anytime property: every global best is a repaired plan).
+        A stopped search answers with its global best polished once against the neighbours'
+        latest bests (a copy: going on is the search run through)."""
         swarm, rngs, pair = self.swarm, self.rngs, self.pair
         for generation in range(swarm.generation + 1, self.config.generations + 1):
             if stop_early is not None and generation > 1 and stop_early(generation):
+                if self.config.polish_generations > 0:
+                    self.stop_answer = (swarm.generation, self.polished_copy())
                 break
             for row, rng in enumerate(rngs):
                 rng.random(out=pair[row])
@@ -193,6 +199,26 @@ class CcpsoSearch:
                 self.polish()
             self.history[:, generation - 1] = swarm.global_cost
             self.nbr_plans = self.exchange(generation, swarm.global_best)
+
+    def polished_copy(self) -> tuple[np.ndarray, np.ndarray]:
+        """The global bests polished once, the swarm left as it is: (plans (B, N, 2), ok (B,))."""
+        swarm = self.swarm
+        best = (
+            swarm.global_best.copy(),
+            swarm.global_rollout.copy(),
+            swarm.global_cost.copy(),
+            swarm.global_ok.copy(),
+        )
+        nbh = neighbourhood(self.problem, self.nbr_plans)
+        polish_batch(
+            self.problem.kernel_arrays,
+            self.kernel_search,
+            (*swarm.kernel_arrays[:7], *best),
+            nbh.desired,
+            nbh.nbr_theta,
+            self.config.polish_iterations,
+        )
+        return best[0], best[3]
 
     def polish(self) -> None:
         """Polish each robot's global best against the neighbours' bests this generation saw:
@@ -211,13 +237,16 @@ class CcpsoSearch:
     def result(self) -> StepResult:
         """The step's answer so far (copies: resuming the search does not change it)."""
         swarm = self.swarm
+        plan, ok = swarm.global_best.copy(), swarm.global_ok.copy()
+        if self.stop_answer is not None and self.stop_answer[0] == swarm.generation:
+            plan, ok = (array.copy() for array in self.stop_answer[1])
         result = finish_step(
             self.problem,
-            swarm.global_best.copy(),
+            plan,
             self.opening,
             self.nbr_plans,
             swarm.generation,
-            swarm.global_ok.copy(),
+            ok,
             self.history.copy(),
             nash_gap=self.nash_gap,
         )
