@@ -55,9 +55,8 @@ CASES: dict[str, Case] = {
         for clamp in (0.1, 0.2, 0.5, 1.0)
     },
 }
-DEFAULT_CASES = ("ccpso", "ccpso-paper", "ccpso-norepair", "sqp")
-# The references need the optional CasADi extra (pip install -e '.[optimum]').
-REFERENCE_CASES = ("central", "exact")
+# The references (central, exact) need the optional CasADi extra (pip install -e '.[optimum]').
+DEFAULT_CASES = ("ccpso", "ccpso-paper", "ccpso-norepair", "sqp", "sqp-2", "central", "exact")
 # Figures: (without repair, with repair) for Figs. 3 and 4, (proposed, baseline) for Fig. 5.
 REPAIR_PAIR = ("ccpso-norepair", "ccpso")
 # Fig. 5 draws CCPSO-MPC against SQP-MPC, with whichever of the others ran beside them.
@@ -74,6 +73,12 @@ LABELS = {
     "central": "centralised optimum",
     "exact": "exact best responses, 2 exchanges",
 }
+
+
+def seeded(scenario: Scenario) -> bool:
+    """Whether the run depends on run.seed: only CCPSO draws random numbers; SQP and the
+    references give the same run for every seed, so a campaign runs them once."""
+    return scenario.mpc.optimizer == "ccpso"
 
 
 def case_scenario(base: Scenario, case: str, seed: int) -> Scenario:

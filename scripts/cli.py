@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import sys
 import time
 from pathlib import Path
@@ -11,6 +12,12 @@ from typing import TextIO
 from world.model.scenario import OPTIMIZERS, Scenario, ScenarioError
 from world.model.scenario_file import default_scenario, load_scenario, with_overrides
 from world.runtime.cli import fail
+
+# Optimizers that need an optional extra: the module, and the install that brings it.
+NEEDS_EXTRA = {
+    name: ("casadi", "pip install -e '.[optimum]'")
+    for name in ("central", "central-free", "exact", "exact-1")
+}
 
 
 def find_child(parent: int, marker: str) -> int | None:
@@ -61,6 +68,14 @@ def add_scenario_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def check_optimizer_installed(optimizer: str) -> None:
+    """Fail (exit 2) if the optimizer's optional extra is not installed."""
+    if optimizer in NEEDS_EXTRA:
+        module, install = NEEDS_EXTRA[optimizer]
+        if importlib.util.find_spec(module) is None:
+            fail(f'mpc.optimizer: "{optimizer}" needs {module}, which is not installed: {install}')
+
+
 def scenario_from_args(args: argparse.Namespace) -> Scenario:
     """The scenario the options describe; a bad one exits with code 2 and a one-line message."""
     try:
@@ -70,7 +85,7 @@ def scenario_from_args(args: argparse.Namespace) -> Scenario:
             scenario = load_scenario(args.scenario)
         else:
             scenario = default_scenario(5 if args.robots is None else args.robots)
-        return with_overrides(
+        scenario = with_overrides(
             scenario,
             seed=args.seed,
             duration_s=args.duration,
@@ -80,6 +95,8 @@ def scenario_from_args(args: argparse.Namespace) -> Scenario:
         )
     except ScenarioError as exc:
         fail(str(exc))
+    check_optimizer_installed(scenario.mpc.optimizer)
+    return scenario
 
 
 class ProgressBar:

@@ -12,11 +12,12 @@ from dataclasses import dataclass
 from multiprocessing import get_context
 from pathlib import Path
 
-from scripts.campaign_cases import CASES, DEFAULT_CASES, case_scenario
+from scripts.campaign_cases import CASES, DEFAULT_CASES, case_scenario, seeded
 from scripts.campaign_summary import format_table, write_figures, write_summary
 from scripts.cli import (
     ProgressBar,
     add_scenario_arguments,
+    check_optimizer_installed,
     scenario_from_args,
 )
 from world.model.convergence import (
@@ -131,6 +132,8 @@ def main(argv: list[str] | None = None) -> int:
     runs = _positive_int(args.runs, "--runs")
     workers = _positive_int(args.workers, "--workers")
     base = scenario_from_args(args)
+    for case in cases:
+        check_optimizer_installed(CASES[case].settings.get("mpc.optimizer", "ccpso"))
     _writable(args.out)
     tasks = _tasks(base, cases, runs, args.out)
 
@@ -178,21 +181,25 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _tasks(base: Scenario, cases: list[str], runs: int, out: Path) -> list[Task]:
-    """One task per seed and case, each with its record's path (the folders made here)."""
+    """One task per seed and case, each with its record's path (the folders made here); a case
+    whose runs do not depend on the seed (SQP, the references) runs once, on the first seed."""
     tasks = []
     try:
         for seed in range(base.run.seed, base.run.seed + runs):
             for case in cases:
+                scenario = case_scenario(base, case, seed)
+                if seed > base.run.seed and not seeded(scenario):
+                    continue
                 folder = out / "records" / case
                 folder.mkdir(parents=True, exist_ok=True)
-                scenario = case_scenario(base, case, seed).to_json()
-                tasks.append(Task(case, seed, scenario, str(folder / f"seed-{seed:04d}.npz")))
+                path = str(folder / f"seed-{seed:04d}.npz")
+                tasks.append(Task(case, seed, scenario.to_json(), path))
     except ScenarioError as exc:
         fail(str(exc))
     except OSError as exc:
         fail(f"--out: cannot write to {str(out)!r}: {exc.strerror or exc}")
-    # The cheap SQP runs go last so they fill the gaps the long ones leave at the end.
-    tasks.sort(key=lambda task: CASES[task.case].settings.get("mpc.optimizer") == "sqp")
+    # The one-off runs go last so they fill the gaps the long ones leave at the end.
+    tasks.sort(key=lambda task: CASES[task.case].settings.get("mpc.optimizer", "ccpso") != "ccpso")
     return tasks
 
 

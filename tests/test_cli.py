@@ -45,3 +45,24 @@ def test_each_command_shows_the_help_of_its_module(command: str) -> None:
     )
     assert via_ccmpc.returncode == direct.returncode == 0, via_ccmpc.stderr
     assert via_ccmpc.stdout == direct.stdout
+
+
+def test_an_optimizer_whose_extra_is_missing_is_one_line_and_exit_2(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import importlib.util
+
+    from scripts import cli
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(
+        importlib.util, "find_spec", lambda name, *a: None if name == "casadi" else real(name, *a)
+    )
+    with pytest.raises(SystemExit) as stop:
+        cli.check_optimizer_installed("exact")
+    assert stop.value.code == 2
+    assert capsys.readouterr().err.strip() == (
+        'error: mpc.optimizer: "exact" needs casadi, which is not installed: '
+        "pip install -e '.[optimum]'"
+    )
+    cli.check_optimizer_installed("ccpso")  # no extra needed

@@ -82,10 +82,12 @@ def test_tiny_campaign_summary_is_what_its_records_say(tmp_path: Path) -> None:
     with (out / "summary.csv").open() as f:
         csv_rows = {row["case"]: row for row in csv.DictReader(f)}
     for case in cases:
+        # SQP draws no random numbers: one run stands for every seed.
+        seeds = [0] if case == "sqp" else [0, 1]
         paths = sorted((out / "records" / case).glob("*.npz"))
-        assert len(paths) == 2
+        assert len(paths) == len(seeds)
         records = [RunRecord.load(p) for p in paths]
-        assert sorted(r.resolved_scenario().run.seed for r in records) == [0, 1]
+        assert sorted(r.resolved_scenario().run.seed for r in records) == seeds
         errors = [recomputed_error(r) for r in records]
         e_t = np.array([performance_index(e, 0.2) for e in errors])
         # The 10 s run has no switch in view: the one judged window is its last 5 s.
@@ -93,10 +95,18 @@ def test_tiny_campaign_summary_is_what_its_records_say(tmp_path: Path) -> None:
         converged = sum(bool(np.all(e <= 0.05)) for e in tail)
         compute_ms = 1e3 * np.concatenate([r.compute_s.ravel() for r in records])
         first_below = [0.2 * int(np.flatnonzero(e <= 0.05)[0]) for e in errors if (e <= 0.05).any()]
+        # Settled: e(t) <= 0.005 on [5, 10] s, the inputs' mean change small on [5, 10) s.
+        changes = [np.abs(np.diff(r.inputs, axis=0))[round(5.0 / 0.2) - 1 :] for r in records]
+        settled = sum(
+            bool(np.all(e <= 0.005) and d[..., 0].mean() <= 0.01 and d[..., 1].mean() <= 0.05)
+            for e, d in zip(tail, changes, strict=True)
+        )
         row = by_case[case]
-        assert row["runs"] == 2
+        assert row["runs"] == len(seeds)
+        assert row["settled"] == settled
         assert row["E_T_mean"] == pytest.approx(e_t.mean(), rel=1e-12)
-        assert row["E_T_std"] == pytest.approx(e_t.std(ddof=1), rel=1e-9, abs=1e-15)
+        std = e_t.std(ddof=1) if len(e_t) > 1 else 0.0
+        assert row["E_T_std"] == pytest.approx(std, rel=1e-9, abs=1e-15)
         assert row["E_T_min"] == pytest.approx(e_t.min(), rel=1e-12)
         assert row["E_T_max"] == pytest.approx(e_t.max(), rel=1e-12)
         assert row["converged"] == converged
@@ -121,7 +131,7 @@ def test_tiny_campaign_summary_is_what_its_records_say(tmp_path: Path) -> None:
     ).resolved_scenario()
     assert sqp.mpc.optimizer == "sqp"
     assert not norepair.ccpso.repair and norepair.ccpso.particles == 10
-    assert len(summary["runs"]) == 6
+    assert len(summary["runs"]) == 5
     for name in (
         "fig3_trajectories.png",
         "fig4_error_repair.png",
