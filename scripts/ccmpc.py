@@ -18,6 +18,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "bench-distributed": ("scripts.bench_distributed", "the paper run over Zenoh vs in-process"),
     "bench-realtime": ("scripts.bench_realtime", "real time at 5 Hz with N robots"),
     "bench-viz": ("scripts.bench_viz", "what Rerun logging costs a run"),
+    "bench-polish": ("scripts.bench_polish", "the polish against SLSQP on the same problems"),
     "view": ("viz", "log a run's telemetry or record to Rerun"),
     "world": ("world", "the world process of a hand-run distributed run"),
     "agent": ("agents", "one robot's agent process of a hand-run distributed run"),
