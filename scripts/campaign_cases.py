@@ -56,9 +56,18 @@ CASES: dict[str, Case] = {
     },
 }
 # The references (central, exact) need the optional CasADi extra (pip install -e '.[optimum]').
-DEFAULT_CASES = ("ccpso", "ccpso-paper", "ccpso-norepair", "sqp", "sqp-2", "central", "exact")
-# Figures: (without repair, with repair) for Figs. 3 and 4, (proposed, baseline) for Fig. 5.
-REPAIR_PAIR = ("ccpso-norepair", "ccpso")
+DEFAULT_CASES = (
+    "ccpso",
+    "ccpso-paper",
+    "ccpso-paper-norepair",
+    "ccpso-norepair",
+    "sqp",
+    "sqp-2",
+    "central",
+    "exact",
+)
+# Figs. 3 and 4: the paper's CCPSO without and with repair (both needed), then ours if it ran.
+REPAIR_CASES = ("ccpso-paper-norepair", "ccpso-paper", "ccpso")
 # Fig. 5 draws CCPSO-MPC against SQP-MPC, with whichever of the others ran beside them.
 SQP_PAIR = ("ccpso", "sqp")
 FIG5_CASES = ("ccpso", "ccpso-paper", "sqp", "sqp-2", "exact", "central")

@@ -13,7 +13,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from scripts.campaign_cases import CASES, FIG5_CASES, LABELS, REPAIR_PAIR, SQP_PAIR
+from scripts.campaign_cases import CASES, FIG5_CASES, LABELS, REPAIR_CASES, SQP_PAIR
 from world.model.convergence import (
     THRESHOLD,
     judge_run,
@@ -205,18 +205,19 @@ def write_figures(out: Path, records: dict[str, list[RunRecord]]) -> list[Path]:
 
     label = {**LABELS, **{c: c for c in records if c not in LABELS}}
     written = []
-    if all(c in records for c in REPAIR_PAIR):
+    if all(c in records for c in REPAIR_CASES[:2]):
+        shown = [c for c in REPAIR_CASES if c in records]
         path = folder / "fig3_trajectories.png"
-        panels = [(f"{label[c]}, seed {_seed(records[c][0])}", records[c][0]) for c in REPAIR_PAIR]
+        panels = [(f"{label[c]}, seed {_seed(records[c][0])}", records[c][0]) for c in shown]
         # The paper's point is that runs without repair sometimes go wrong: show the worst too.
-        worst = max(records[REPAIR_PAIR[0]], key=lambda r: float(r.E_T))
-        if worst is not records[REPAIR_PAIR[0]][0]:
-            panels.insert(1, (f"{label[REPAIR_PAIR[0]]}, worst E_T (seed {_seed(worst)})", worst))
+        worst = max(records[shown[0]], key=lambda r: float(r.E_T))
+        if worst is not records[shown[0]][0]:
+            panels.insert(1, (f"{label[shown[0]]}, worst E_T (seed {_seed(worst)})", worst))
         figures.trajectory_figure(panels, path)
         written.append(path)
         path = folder / "fig4_error_repair.png"
         figures.error_band_figure(
-            [(label[c], *errors(c)) for c in REPAIR_PAIR],
+            [(label[c], *errors(c)) for c in shown],
             path,
             windows=windows,
             switch_times_s=switches,

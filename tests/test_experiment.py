@@ -55,7 +55,7 @@ def test_tiny_campaign_summary_is_what_its_records_say(tmp_path: Path) -> None:
     scenario_file = tmp_path / "tiny.toml"
     scenario_file.write_text(TINY)
     out = tmp_path / "campaign"
-    cases = ["ccpso", "ccpso-norepair", "sqp"]
+    cases = ["ccpso", "ccpso-paper", "ccpso-paper-norepair", "sqp"]
     done = subprocess.run(
         [
             sys.executable,
@@ -127,11 +127,12 @@ def test_tiny_campaign_summary_is_what_its_records_say(tmp_path: Path) -> None:
     # The case settings reached the runs.
     sqp = RunRecord.load(out / "records" / "sqp" / "seed-0000.npz").resolved_scenario()
     norepair = RunRecord.load(
-        out / "records" / "ccpso-norepair" / "seed-0001.npz"
+        out / "records" / "ccpso-paper-norepair" / "seed-0001.npz"
     ).resolved_scenario()
     assert sqp.mpc.optimizer == "sqp"
     assert not norepair.ccpso.repair and norepair.ccpso.particles == 10
-    assert len(summary["runs"]) == 5
+    assert norepair.ccpso.polish_generations == 0
+    assert len(summary["runs"]) == 7
     for name in (
         "fig3_trajectories.png",
         "fig4_error_repair.png",
