@@ -23,7 +23,7 @@ from agents.mpc.sqp import (
 )
 from world.model.record import RunRecord
 from world.model.scenario import Scenario
-from world.model.scenario_file import default_scenario, scenario_from_dict
+from world.model.scenario_file import default_scenario, scenario_from_dict, with_overrides
 
 
 def scenario_with(**tables: dict[str, object]) -> Scenario:
@@ -177,3 +177,23 @@ def test_slsqp_runs_on_one_blas_thread_and_the_count_is_restored() -> None:
     with one_blas_thread():
         assert [get() for get, _ in controls] == [1] * len(controls)
     assert [get() for get, _ in controls] == before
+
+
+def test_two_exchanges_over_zenoh_equal_in_process_and_judge_against_the_second(
+    tmp_path, processes
+) -> None:
+    from helpers import assert_same_record, finish
+
+    args = ("--robots", "3", "--duration", "2", "--optimizer", "sqp", "--no-save")
+    out = tmp_path / "run.npz"
+    code, _, stderr = finish(
+        processes.launch(*args, "--set", "mpc.sqp_exchanges=2", "--out", str(out)), timeout_s=120
+    )
+    assert code == 0, stderr[-2000:]
+    base = with_overrides(default_scenario(3), duration_s=2.0, optimizer="sqp")
+    two = run_inprocess(with_overrides(base, settings=["mpc.sqp_exchanges=2"]))
+    assert_same_record(RunRecord.load(out), two)
+    one = run_inprocess(base)
+    # The second round starts from the first's answers: more iterations in all, another plan.
+    assert two.generations.sum() > one.generations.sum()
+    assert not np.array_equal(two.plans, one.plans)
