@@ -73,10 +73,15 @@ class Children:
         self.commands: dict[str, tuple[str, list[str]]] = {}
         self.env = child_environment()
 
-    def start(self, name: str, module: str, options: list[str]) -> None:
+    def start(self, name: str, module: str, options: list[str], *, quiet: bool = False) -> None:
+        """quiet: the child's stdout is dropped (the world's and the router's lines are for
+        hand-run hosts; the launcher prints its own)."""
         self.commands[name] = (module, options)
         self.procs[name] = subprocess.Popen(
-            [sys.executable, "-m", module, *options], env=self.env, stdin=subprocess.DEVNULL
+            [sys.executable, "-m", module, *options],
+            env=self.env,
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.DEVNULL if quiet else None,
         )
 
     def exited(self) -> dict[str, int]:
@@ -133,7 +138,7 @@ def run_distributed(
         world = [*common, "--scenario", str(scenario_file), "--out", str(out), *network.world]
         world += network.member_argv(WORLD)
         world += [*(world_options or []), *(["--wait-viz", f"{VIZ_WAIT_S:g}"] if recording else [])]
-        children.start("world", "world", world)
+        children.start("world", "world", world, quiet=True)
         if recording:
             logger = _start_logger(viz, keys, network, scenario_file, children.env)
         for j in range(scenario.robot_count):

@@ -43,6 +43,9 @@ def summary(
         )
     if restarts:
         lines.append(f"restarts      {restarts}")
+    if str(record.incomplete):  # a record of the steps done is no finished run
+        steps = f"{len(record.inputs)} of {scenario.step_count} steps"
+        lines.append(f"incomplete    {steps}: {record.incomplete}")
     return "\n".join(lines)
 
 

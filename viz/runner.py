@@ -96,6 +96,9 @@ def replay(args: argparse.Namespace, options: VizOptions, stop: StopFlag) -> int
         scenario = record.resolved_scenario()
     except (OSError, KeyError, ValueError) as exc:
         fail(f"--record: cannot read {str(args.record)!r}: {exc}")
+    if str(record.incomplete):
+        steps = f"{len(record.inputs)} of {scenario.step_count} steps"
+        print(f"viz: the record is incomplete ({steps}): {record.incomplete}", file=sys.stderr)
     session = Session(scenario, options, args.recording_id or args.run_id or args.record.stem)
     for k in range(len(record.inputs)):
         if stop:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 from pathlib import Path
 
 from world.model.scenario import Scenario, ScenarioError
@@ -13,9 +14,11 @@ from world.model.scenario_file import (
     with_overrides,
 )
 from world.runtime.cli import (
+    add_insecure_argument,
     add_session_arguments,
     add_startup_timeout_argument,
     add_version_argument,
+    check_open_router,
     check_out_file,
     check_startup_timeout,
     config_from_args,
@@ -25,7 +28,7 @@ from world.runtime.cli import (
 from world.runtime.codec import WireError
 from world.runtime.keys import KeySpace
 from world.runtime.options import add_run_option_arguments, run_options_from_args
-from world.runtime.process import run_world
+from world.runtime.process import DEFAULT_STEP_TIMEOUT_S, STEP_TIMEOUT_FACTOR, run_world
 from world.runtime.served import check_served_size
 from world.runtime.session import DEFAULT_ENDPOINT, StopFlag, check_endpoint
 
@@ -54,6 +57,15 @@ def build_parser() -> argparse.ArgumentParser:
         help="open the session as a Zenoh router listening here (agents then --connect to it)",
     )
     add_startup_timeout_argument(parser, what="the agents")
+    parser.add_argument(
+        "--step-timeout",
+        type=float,
+        default=DEFAULT_STEP_TIMEOUT_S,
+        metavar="SECONDS",
+        help="lockstep: fail the run when a step's reports take longer than this, or than "
+        f"{STEP_TIMEOUT_FACTOR:g} x the slowest step so far (default: %(default)s)",
+    )
+    add_insecure_argument(parser)
     add_run_option_arguments(parser)
     add_version_argument(parser)
     parser.add_argument(
@@ -98,8 +110,13 @@ def main(argv: list[str] | None = None) -> int:
         options = run_options_from_args(args)
         keys = KeySpace(args.run_id, args.prefix)
         check_served_size(scenario, keys.run_id, options.to_wire())
+        if not (math.isfinite(args.step_timeout) and 0 < args.step_timeout <= 3600):
+            timeout_s = args.step_timeout
+            raise WireError(f"--step-timeout: must be in (0, 3600] seconds, got {timeout_s}")
         if args.router is not None:
             check_endpoint(args.router)
+            if args.credentials is None:
+                check_open_router(args.router, args.insecure, "--router")
         config = config_from_args(
             args,
             listen_default=DEFAULT_ENDPOINT,
@@ -127,6 +144,7 @@ def main(argv: list[str] | None = None) -> int:
         options=options,
         wait_viz_s=args.wait_viz,
         gone_grace_s=2 * args.lease + 1.0,  # the agents' grace for the world, the other way
+        step_timeout_s=args.step_timeout,
     )
 
 

@@ -3,7 +3,8 @@
 Worlds, agents and launchers on any host join it with `--connect ENDPOINT`; any number of runs
 can share it, each in its own key space. With `--credentials DIR/router` (a prepared run's
 router folder) it listens on tls/ endpoints only, admits only that run's members (mutual TLS
-and a password each) and enforces the run's access-control list. Runs until SIGINT or SIGTERM.
+and a password each) and enforces the run's access-control list. Without credentials it is open
+and listens on loopback only, unless `--insecure`. Runs until SIGINT or SIGTERM.
 """
 
 from __future__ import annotations
@@ -15,9 +16,11 @@ import time
 import zenoh
 
 from world.runtime.cli import (
+    DEFAULT_LEASE_S,
     EXIT_BAD_INPUT,
     EXIT_FAILED,
     EXIT_OK,
+    add_insecure_argument,
     add_security_arguments,
     router_config_from_args,
 )
@@ -30,11 +33,19 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--listen", metavar="ENDPOINT", default=DEFAULT_ENDPOINT, help="default: %(default)s"
     )
+    parser.add_argument(
+        "--lease",
+        type=float,
+        default=DEFAULT_LEASE_S,
+        metavar="SECONDS",
+        help="Zenoh lease: a silent member counts as gone after this (default: %(default)s)",
+    )
     add_security_arguments(
         parser,
         credentials_help="the router's folder of a prepared run (DIR/router): admit only the "
         "run's members and enforce its access-control list; needs --listen tls/HOST:PORT",
     )
+    add_insecure_argument(parser)
     return parser
 
 

@@ -39,6 +39,12 @@ CORE_FIELDS: tuple[tuple[str, str, str], ...] = (
     ("dropped_messages", "()", "bad or stale payloads the processes dropped"),
     ("injected_drops", "(M,)", "best messages each robot's fault injection dropped"),
     ("injected_delays", "(M,)", "best messages each robot's fault injection delayed"),
+    (
+        "incomplete",
+        "()",
+        "why the run ended before its last step (a failure or a signal); empty "
+        "when it applied every step",
+    ),
     ("scenario", "str", "the resolved scenario as JSON"),
 )
 # Fields that measure the machine a run ran on, not the run: they differ between two runs of
@@ -119,6 +125,7 @@ def _fill_later_fields(values: dict[str, np.ndarray]) -> None:
     steps, robots = values["inputs"].shape[:2]
     for name in ("injected_drops", "injected_delays"):
         values.setdefault(name, np.zeros(robots, dtype=np.int64))
+    values.setdefault("incomplete", np.array(""))
     for f in ROBOT_STEP_FIELDS:
         if not f.shape:
             values.setdefault(f.name, np.full((steps, robots), f.default, f.dtype))
@@ -170,8 +177,10 @@ def record_of(
     dropped_messages: int = 0,
     injected_drops: np.ndarray | None = None,
     injected_delays: np.ndarray | None = None,
+    incomplete: str = "",
 ) -> RunRecord:
-    """The record of the loop's applied steps (all of them after a complete run)."""
+    """The record of the loop's applied steps (all of them after a complete run); incomplete:
+    why the run ended early ("" when it did not)."""
     scenario, k = loop.scenario, loop.done
     states = loop.states[: k + 1].copy()
     evaluation = evaluate_states(scenario, states)
@@ -190,6 +199,7 @@ def record_of(
         dropped_messages=np.array(dropped_messages),
         injected_drops=np.asarray(drops, dtype=np.int64).copy(),
         injected_delays=np.asarray(delays, dtype=np.int64).copy(),
+        incomplete=np.array(incomplete),
         scenario=scenario.to_json(),
         **{name: values[:k].copy() for name, values in loop.rows.items()},
         **{name: values[:k].copy() for name, values in loop.world_rows.items()},

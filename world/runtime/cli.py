@@ -152,6 +152,34 @@ def add_session_arguments(
     add_security_arguments(group)
 
 
+def add_insecure_argument(parser: argparse.ArgumentParser | argparse._ArgumentGroup) -> None:
+    parser.add_argument(
+        "--insecure",
+        action="store_true",
+        help="run an open router on a non-loopback address: anyone who reaches it is a member "
+        "(trusted networks only; the default is the secure topology, see --credentials)",
+    )
+
+
+_LOOPBACK_HOSTS = ("localhost", "[::1]", "::1")
+
+
+def is_loopback(endpoint: str) -> bool:
+    """Whether `endpoint` (proto/host:port) listens on this host only."""
+    host = endpoint.split("/", 1)[-1].rsplit(":", 1)[0]
+    return host in _LOOPBACK_HOSTS or host.startswith("127.")
+
+
+def check_open_router(endpoint: str, insecure: bool, option: str) -> None:
+    """An open (unauthenticated) router only on loopback, or when --insecure says so."""
+    if not insecure and not is_loopback(endpoint):
+        raise WireError(
+            f"{option}: an open router on {endpoint} admits anyone who reaches it; give "
+            "--credentials of a prepared run (python -m world.runtime.credentials prepare), or "
+            "--insecure on a trusted network"
+        )
+
+
 def check_lease(lease_s: float) -> float:
     if not (math.isfinite(lease_s) and 0.1 <= lease_s <= 600):
         raise WireError(f"--lease: must be in [0.1, 600] seconds, got {lease_s}")
@@ -232,9 +260,11 @@ def router_config_from_args(args: argparse.Namespace) -> zenoh.Config:
     user_file = getattr(args, "zenoh_config", None)
     if user_file is not None:
         check_user_file(user_file)
+    lease_s = check_lease(args.lease)
     if args.credentials is None:
-        settings = session_settings(mode="router", listen=[args.listen])
+        check_open_router(args.listen, args.insecure, "--listen")
+        settings = session_settings(mode="router", listen=[args.listen], lease_s=lease_s)
     else:
         found = check_member(load_member(args.credentials), ROUTER, None, None)
-        settings = router_settings(found, [args.listen])
+        settings = router_settings(found, [args.listen], lease_s=lease_s)
     return zenoh_config(settings, user_file)

@@ -16,6 +16,7 @@ same record whatever the transport. After the last step the world publishes the 
 
 from __future__ import annotations
 
+import json
 import logging
 import time
 from pathlib import Path
@@ -50,6 +51,11 @@ log = logging.getLogger("world")
 
 # How long the world waits for the agents to leave after the last step.
 LEAVE_TIMEOUT_S = 5.0
+# Lockstep: the longest a step may wait for its reports, unless the slowest step so far times
+# STEP_TIMEOUT_FACTOR is longer (a stuck agent, or a token held by another process, must not
+# hold the run for good).
+DEFAULT_STEP_TIMEOUT_S = 30.0
+STEP_TIMEOUT_FACTOR = 10.0
 
 
 class World:
@@ -64,8 +70,18 @@ class World:
         options: RunOptions | None = None,
         wait_viz_s: float = 0.0,
         gone_grace_s: float = 3.0,
+        step_timeout_s: float = DEFAULT_STEP_TIMEOUT_S,
     ) -> None:
         self.options = options or RunOptions()
+        self.step_timeout_s = step_timeout_s
+        self.slowest_step_s = 0.0
+        self.session: zenoh.Session | None = None
+        self.client = False  # joined a router: losing it is named as such
+        # Realtime: robots that hold their tokens but stopped reporting (a process holding a
+        # dead agent's token, or a stuck agent), out of the roster until their tokens change.
+        self.silent_since: dict[int, float] = {}
+        self.heard: dict[int, float] = {}  # robot -> when its newest report came, late or not
+        self.dropped: set[int] = set()
         # How long the world waits for a robot when every one has left (a router or a link
         # lost and coming back) before it fails the run.
         self.gone_grace_s = gone_grace_s
@@ -104,16 +120,19 @@ class World:
         """Steps applied."""
         return self.loop.done
 
-    def record(self) -> RunRecord:
-        """The record of the steps applied so far (all of them after a complete run)."""
+    def record(self, incomplete: str = "") -> RunRecord:
+        """The record of the steps applied so far (all of them after a complete run);
+        incomplete: why the run ended early."""
         return record_of(
             self.loop,
             dropped_messages=int(self.drops.total + self.agent_drops.sum()),
             injected_drops=self.injected[0],
             injected_delays=self.injected[1],
+            incomplete=incomplete,
         )
 
     def run(self, session: zenoh.Session, *, startup_timeout_s: float) -> None:
+        self.session = session
         entities = self._declare(session)
         # Declarations first, the token last: whoever sees the token can use all of them.
         token = session.liveliness().declare_token(self.keys.alive_world())
@@ -184,9 +203,14 @@ class World:
         if not self.presence.ready:  # every robot gone: no run goes on without its robots
             self._wait_for_a_robot(k)
         self._step_begins(k)
-        self.roster = np.array([j in self.presence.ready for j in range(self.scenario.robot_count)])
+        robots = range(self.scenario.robot_count)
+        self.roster = np.array([j in self.presence.ready and j not in self.dropped for j in robots])
+        began = time.perf_counter()
         self._publish_states(k, tick)
         self._collect(k, deadline)
+        self.slowest_step_s = max(self.slowest_step_s, time.perf_counter() - began)
+        if deadline is not None:
+            self._note_silent(k)
         self._apply(k, deadline)
         self._telemetry.put(encode_telemetry(self.loop.telemetry(k)))
 
@@ -233,12 +257,48 @@ class World:
         while not self.presence.ready:
             event = self.inbox.get(self.stop, until)
             if event is None:
+                steps = self.scenario.step_count
+                if self.router_lost():
+                    raise RunFailedError(
+                        f"lost the router before step {k} of {steps}: no link to it, and it "
+                        f"was not back within {self.gone_grace_s:g} s"
+                    )
                 raise RunFailedError(
-                    f"every robot left the run before step {k} of {self.scenario.step_count} "
-                    f"and none came back within {self.gone_grace_s:g} s (the router or the "
-                    "network lost?); the record holds the steps done"
+                    f"every robot left the run before step {k} of {steps} and none came back "
+                    f"within {self.gone_grace_s:g} s (the network lost?)"
                 )
             self._handle(event, step=k)
+
+    def router_lost(self) -> bool:
+        """A client world with no link to a router (SIGKILLed, or the network cut)."""
+        if not self.client or self.session is None:
+            return False
+        try:
+            return not list(self.session.info.routers_zid())
+        except zenoh.ZError:
+            return True
+
+    def _note_silent(self, k: int) -> None:
+        """Realtime: a roster robot that holds its tokens but has sent no report for the gone
+        grace is named and left out of the roster until its tokens change."""
+        now = time.perf_counter()
+        for j in np.flatnonzero(self.roster):
+            j = int(j)
+            if j in self.reports or j not in self.presence.alive:
+                self.silent_since.pop(j, None)
+                continue
+            since = max(self.silent_since.setdefault(j, now), self.heard.get(j, -np.inf))
+            if now - since > self.gone_grace_s:
+                self.dropped.add(j)
+                log.error(
+                    "robot %d holds its tokens but sent no report for %.1f s (up to step %d): "
+                    "left out of the run until its tokens change (a stuck agent, or another "
+                    "process holding %s?)",
+                    j,
+                    now - since,
+                    k,
+                    self.keys.alive_robot(j),
+                )
 
     def _idle_until(self, until: float, *, step: int) -> None:
         while (event := self.inbox.get(self.stop, until)) is not None:
@@ -250,6 +310,9 @@ class World:
         final one or the deadline."""
         self.reports, self.received, self.refined = {}, {}, set()
         reports = self.reports
+        if deadline is None:  # lockstep: bounded too, by the step timeout
+            budget_s = max(self.step_timeout_s, STEP_TIMEOUT_FACTOR * self.slowest_step_s)
+            until = time.perf_counter() + budget_s
         while True:
             waiting = [
                 j
@@ -260,9 +323,15 @@ class World:
             ]
             if not waiting:
                 return
-            event = self.inbox.get(self.stop, deadline)
+            event = self.inbox.get(self.stop, deadline if deadline is not None else until)
             if event is None:
-                return
+                if deadline is not None:
+                    return
+                raise RunFailedError(
+                    f"step {k}: no report from robots {waiting} within {budget_s:g} s, though "
+                    "they hold their tokens (a stuck agent, or another process holding a "
+                    "robot's token?)"
+                )
             self._handle(event, step=k, deadline=deadline)
 
     def _apply(self, k: int, deadline: float | None) -> None:
@@ -292,12 +361,17 @@ class World:
         thread woke late and found it queued) is late, as if it had come after the wait."""
         kind, tag, value = event
         if kind == "presence":
+            parsed = self.keys.parse_presence(tag)
+            if parsed is not None and parsed[1] is not None:  # its tokens changed: back in
+                self.dropped.discard(parsed[1])
+                self.silent_since.pop(parsed[1], None)
             left = self.presence.update(tag, value)
             if left is not None and self.running:
                 log.warning("%s left the run during step %d", left, self.done)
             return
         robot: int = tag
         value, received_s = value
+        self.heard[robot] = received_s
         source = self.keys.report(robot)
         earlier = self.reports.get(robot)
         try:
@@ -348,6 +422,7 @@ def run_world(
     options: RunOptions | None = None,
     wait_viz_s: float = 0.0,
     gone_grace_s: float = 3.0,
+    step_timeout_s: float = DEFAULT_STEP_TIMEOUT_S,
 ) -> int:
     """Run the world until the scenario ends or a signal; write the record; the exit code.
 
@@ -355,25 +430,46 @@ def run_world(
     robots are ready, wait up to this long for the Rerun logger's token.
     """
     world = World(
-        scenario, keys, stop, options=options, wait_viz_s=wait_viz_s, gone_grace_s=gone_grace_s
+        scenario,
+        keys,
+        stop,
+        options=options,
+        wait_viz_s=wait_viz_s,
+        gone_grace_s=gone_grace_s,
+        step_timeout_s=step_timeout_s,
     )
+    world.client = json.loads(config.get_json("mode")) == "client"
     try:
         session = open_session(config)
     except zenoh.ZError as exc:
         log.error("cannot open a Zenoh session: %s", str(exc).split(" at ")[0])
         return EXIT_FAILED
-    code = EXIT_OK
+    # One line at the start and one at the end, on stdout: what a hand-run host needs.
+    print(
+        f"run {keys.run_id}: {scenario.robot_count} robots, {scenario.step_count} steps, "
+        f"{world.mode}; waiting for the agents",
+        flush=True,
+    )
+    code, incomplete = EXIT_OK, "stopped before step 0"
     try:
         with closing(session, log):
             world.run(session, startup_timeout_s=startup_timeout_s)
+        incomplete = ""
     except StopRequestedError as exc:
         log.warning("stopped by %s after %d of %d steps", exc, world.done, scenario.step_count)
-        code = EXIT_STOPPED
+        code, incomplete = EXIT_STOPPED, f"stopped by {exc}"
     except RunFailedError as exc:
-        log.error("%s", exc)
-        code = EXIT_FAILED
+        log.error("%s; the record holds the steps done, marked incomplete", exc)
+        code, incomplete = EXIT_FAILED, str(exc)
     finally:
-        world.record().save(out)
+        record = world.record(incomplete)
+        record.save(out)
+        end = "complete" if not incomplete else "INCOMPLETE"
+        print(
+            f"run {keys.run_id}: {end}, {world.done} of {scenario.step_count} steps, "
+            f"E_T {float(record.E_T):.4f}, e(t_f) {float(record.error[-1]):.4f}; record {out}",
+            flush=True,
+        )
     if world.late_reports:
         log.warning("%d reports came after their step was applied (ignored)", world.late_reports)
     late_refinements = int(world.loop.rows["refinement_late"].sum())
