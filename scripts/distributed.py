@@ -40,6 +40,8 @@ from world.runtime.spawn import child_environment
 from world.runtime.telemetry import decode_telemetry
 from world.runtime.wire import Limits
 
+# Children whose exit ends the run, whatever their code (the agents may die and be restarted).
+WORLD_SIDE = frozenset({"world", "router"})
 # SIGINT/SIGTERM to the launcher: every process gone within this, SIGKILL after it.
 STOP_GRACE_S = 4.5
 MAX_RESTARTS = 10
@@ -135,6 +137,8 @@ def run_distributed(
         common = ["--run-id", keys.run_id, "--prefix", keys.prefix]
         common += ["--startup-timeout", f"{startup_timeout_s:g}"]
         recording = viz is not None and viz.enabled
+        if network.router_listen is not None:  # the secure run's router, before its members
+            children.start("router", "world.router", network.router_argv(), quiet=True)
         world = [*common, "--scenario", str(scenario_file), "--out", str(out), *network.world]
         world += network.member_argv(WORLD)
         world += [*(world_options or []), *(["--wait-viz", f"{VIZ_WAIT_S:g}"] if recording else [])]
@@ -265,8 +269,8 @@ class Supervisor:
             exited = self.children.exited()
             if exited.get("world") == EXIT_OK:
                 return None
-            failed = [n for n, code in exited.items() if code != EXIT_OK or n == "world"]
-            if self.ready_at is not None and "world" not in failed:
+            failed = [n for n, code in exited.items() if code != EXIT_OK or n in WORLD_SIDE]
+            if self.ready_at is not None and not WORLD_SIDE & set(failed):
                 self._agents_died(failed)  # the run goes on without them, or with new ones
                 failed = []
             if failed:
@@ -310,6 +314,13 @@ class Supervisor:
 
     def _after_the_end(self, end: float, out: Path, mode: str) -> int:
         children = self.children
+        router = children.procs.pop("router", None)
+        if router is not None:  # the run's router serves until its run has ended
+            router.send_signal(signal.SIGTERM)
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                router.wait(timeout=STOP_GRACE_S)
+            if router.poll() is None:
+                router.kill()
         # The agents leave on the world's last states, before the world exits.
         for proc in children.procs.values():
             with contextlib.suppress(subprocess.TimeoutExpired):

@@ -11,6 +11,7 @@ import argparse
 import contextlib
 import dataclasses
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -20,7 +21,7 @@ from scripts.cli import (
     scenario_from_args,
 )
 from scripts.distributed import STARTUP_PER_ROBOT_S, STARTUP_TIMEOUT_S, run_distributed
-from scripts.network import Network
+from scripts.network import Network, prepare_credentials
 from scripts.summary import files_lines, summary
 from viz.options import VizOptions, VizOptionsError, add_viz_arguments
 from viz.options import viz_options_from_args as parse_viz_options
@@ -74,7 +75,15 @@ def build_parser() -> argparse.ArgumentParser:
     where.add_argument(
         "--router",
         metavar="ENDPOINT",
-        help="the world opens a Zenoh router listening at ENDPOINT; all others join it",
+        help="a secure run through a router listening at HOST:PORT of ENDPOINT (mutual TLS, "
+        "passwords, default-deny access control; credentials generated into a temporary "
+        "folder, or into --credentials DIR when DIR does not exist yet); all processes join it",
+    )
+    group.add_argument(
+        "--insecure",
+        action="store_true",
+        help="with --router: an open run instead (the world opens a plain router: anyone who "
+        "reaches it is a member; trusted networks only)",
     )
     add_startup_timeout_argument(
         group,
@@ -147,31 +156,46 @@ def main(argv: list[str] | None = None) -> int:
         options = run_options_from_args(args)
         keys = run_keys(args, scenario.robot_count)
         check_served_size(scenario, keys.run_id, options.to_wire())
-        network = Network.from_args(
-            args, robots=scenario.robot_count, lease_s=check_lease(args.lease)
-        )
-        network.check_members(scenario.robot_count, keys, viewer=viz is not None and viz.enabled)
+        robots = scenario.robot_count
+        network = Network.from_args(args, robots=robots, lease_s=check_lease(args.lease))
+        if network.router_listen is None:
+            network.check_members(robots, keys, viewer=viz is not None and viz.enabled)
     except WireError as exc:
         fail(str(exc))
     lease = ["--lease", f"{args.lease:g}"]
     world_argv = [*options.world_argv(), *lease]
-    return run_distributed(
-        scenario,
-        keys,
-        network,
-        args.out,
-        args.startup_timeout,
-        world_options=world_argv,
-        agent_options=lease,
-        restart=args.restart,
-        viz=viz,
-        mode=options.mode,
-    )
+    with tempfile.TemporaryDirectory(prefix="ccmpc-credentials-") as tmp:
+        if network.router_listen is not None:
+            try:
+                network = prepare_credentials(network, Path(tmp) / "run", keys, robots)
+                network.check_members(robots, keys, viewer=viz is not None and viz.enabled)
+            except WireError as exc:
+                fail(str(exc))
+            print(
+                f"note: a secure run: the router listens on {network.router_listen} (mutual "
+                f"TLS, passwords, access control); members' folders in {network.credentials}"
+                + (" (deleted at the end)" if args.credentials is None else "")
+                + "; --insecure for an open run",
+                file=sys.stderr,
+            )
+        return run_distributed(
+            scenario,
+            keys,
+            network,
+            args.out,
+            args.startup_timeout,
+            world_options=world_argv,
+            agent_options=lease,
+            restart=args.restart,
+            viz=viz,
+            mode=options.mode,
+        )
 
 
 def run_keys(args: argparse.Namespace, robots: int) -> KeySpace:
     """The run's key space: --run-id (default: a new one), or a prepared run's own."""
-    if args.credentials is None:
+    secure_router = args.router is not None and not args.insecure
+    if args.credentials is None or (secure_router and not args.credentials.exists()):
         return KeySpace(args.run_id or new_run_id(), args.prefix)
     from world.runtime.credentials import load_run
 

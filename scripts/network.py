@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import socket
 import sys
 import time
@@ -19,6 +20,7 @@ from world.runtime.cli import DEFAULT_LEASE_S
 from world.runtime.keys import KeySpace
 from world.runtime.members import (
     LAUNCHER,
+    ROUTER,
     VIEWER,
     WORLD,
     SecurityError,
@@ -53,6 +55,7 @@ class Network:
     lease_s: float = DEFAULT_LEASE_S
     credentials: Path | None = None  # a prepared run's folder: each child gets its member's
     zenoh_config: Path | None = None  # the user's Zenoh file, passed to every child
+    router_listen: str | None = None  # a secure router the launcher starts (tls/HOST:PORT)
 
     def member_argv(self, member: str) -> list[str]:
         """The options that tell a child which member it is (none for an open run)."""
@@ -74,6 +77,8 @@ class Network:
             check_user_file(zcfg)
             zcfg = zcfg.resolve()
         credentials = getattr(args, "credentials", None)
+        if args.router is not None and not getattr(args, "insecure", False):
+            return cls.secure_router(args.router, credentials, lease_s, zcfg)
         if credentials is not None:
             if args.connect is None:
                 raise SecurityError(
@@ -95,12 +100,47 @@ class Network:
             )
         if router is not None:
             ep = check_endpoint(router)
-            return cls(("--router", ep), ("--connect", ep), "client", ep, lease_s, None, zcfg)
+            world = ("--router", ep, *(("--insecure",) if args.router is not None else ()))
+            return cls(world, ("--connect", ep), "client", ep, lease_s, None, zcfg)
         if args.connect is not None:
             ep = check_endpoint(args.connect)
             return cls(("--connect", ep), ("--connect", ep), "client", ep, lease_s, None, zcfg)
         ep = check_endpoint(args.listen or f"tcp/127.0.0.1:{free_port()}")
         return cls(("--listen", ep), ("--peer", ep), "peer", ep, lease_s, None, zcfg)
+
+    @classmethod
+    def secure_router(
+        cls, endpoint: str, credentials: Path | None, lease_s: float, zcfg: Path | None
+    ) -> Network:
+        """`--router ENDPOINT` without --insecure: the launcher starts `python -m world.router`
+        listening on tls/HOST:PORT with the run's credentials (generated into `credentials`,
+        or a temporary folder, by `prepare_credentials`), and every process joins it."""
+        proto_host, port = check_endpoint(endpoint).rsplit(":", 1)
+        host = proto_host.split("/", 1)[1]
+        listen = f"tls/{host}:{port}"
+        local = "127.0.0.1" if host in ("0.0.0.0", "[::]") else host
+        ep = f"tls/{local}:{port}"
+        folder = None if credentials is None else credentials.resolve()
+        net = ("--connect", ep)
+        return cls(net, net, "client", ep, lease_s, folder, zcfg, router_listen=listen)
+
+    def router_hosts(self) -> list[str]:
+        """The names and addresses the launcher's router certificate lists: loopback, the
+        address it listens on, and this host's names (for agents on other hosts)."""
+        assert self.router_listen is not None
+        host = self.router_listen.split("/", 1)[1].rsplit(":", 1)[0].strip("[]")
+        names = ["localhost", "127.0.0.1", "::1"]
+        if host not in ("0.0.0.0", "::"):
+            names.append(host)
+        names += [socket.gethostname(), socket.getfqdn()]
+        return [n for n in dict.fromkeys(names) if n and _usable_host(n)]
+
+    def router_argv(self) -> list[str]:
+        assert self.router_listen is not None and self.credentials is not None
+        return [
+            *("--credentials", str(self.credentials / ROUTER), "--listen", self.router_listen),
+            *("--lease", f"{self.lease_s:g}"),
+        ]
 
     def launcher_config(self, connect_timeout_s: float) -> zenoh.Config:
         if self.credentials is not None:
@@ -126,6 +166,28 @@ class Network:
         members = [WORLD, LAUNCHER, *(robot_member(j) for j in range(robots))]
         for name in members + ([VIEWER] if viewer else []):
             check_member(load_member(self.credentials / name), name, keys.run_id, keys.prefix)
+
+
+def _usable_host(name: str) -> bool:
+    try:
+        from world.runtime.credentials import _host_names
+
+        _host_names([name])
+    except SecurityError:
+        return False
+    return True
+
+
+def prepare_credentials(network: Network, folder: Path, keys: KeySpace, robots: int) -> Network:
+    """The network with its secure router's credentials: those already in `network`'s folder
+    (prepared by hand), or else new ones written into `folder`."""
+    from world.runtime.credentials import prepare
+
+    if network.credentials is not None and network.credentials.exists():
+        return network
+    target = network.credentials or folder
+    prepare(target, keys.run_id, robots, hosts=network.router_hosts(), prefix=keys.prefix)
+    return dataclasses.replace(network, credentials=target.resolve())
 
 
 def free_port() -> int:

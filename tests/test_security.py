@@ -858,9 +858,10 @@ def test_a_robots_folder_is_refused_for_another_robot_and_tcp_with_credentials(
             *("-m", "scripts.launch", "--robots", "5", "--out", str(tmp_path / "l.npz")),
             *("--connect", endpoint, "--credentials", str(folder)),
         ),
-        "its router": (
-            *("-m", "scripts.launch", "--robots", "3", "--out", str(tmp_path / "l.npz")),
-            *("--router", endpoint, "--credentials", str(folder)),
+        "admits anyone who reaches it": (*("-m", "world.router", "--listen", "tcp/0.0.0.0:7447"),),
+        "--lease: must be in": (
+            *("-m", "world.router", "--listen", endpoint, "--lease", "nan"),
+            *("--credentials", str(folder / "router")),
         ),
     }
     started = {what: processes.start(*argv) for what, argv in cases.items()}
