@@ -12,9 +12,9 @@
         robot hold their tokens, then `step <n>` for the n-th telemetry message, until SIGTERM.
     squat PEER RUN ROBOT : an open run's outsider (peer mode): holds robot ROBOT's alive and
         ready tokens, prints `holding`, until SIGTERM.
-    future PEER RUN ROBOT K ROBOTS : an open run's outsider: once the world and every robot are
-        there, publishes one well-formed state of step K for robot ROBOT (a state from the
-        future), prints `sent`, then stays until SIGTERM.
+    future PEER RUN ROBOTS J:K... : an open run's outsider: once the world and every robot are
+        there, publishes one well-formed state of step K for each robot J (a state from the
+        future; K = the step count is the run's end), prints `sent`, then stays until SIGTERM.
 
 Every session is opened in this process (a process lives in one network namespace; nothing is
 forked after zenoh.open) and closed before it exits.
@@ -162,7 +162,7 @@ def _squat(peer: str, run_id: str, robot: int) -> int:
     return 0
 
 
-def _future(peer: str, run_id: str, robot: int, k: int, robots: int) -> int:
+def _future(peer: str, run_id: str, robots: int, forged: list[tuple[int, int]]) -> int:
     keys = KeySpace(run_id)
     presence = Presence(keys)
     with _open_peer(peer) as session:
@@ -171,14 +171,15 @@ def _future(peer: str, run_id: str, robot: int, k: int, robots: int) -> int:
             lambda s: presence.update(str(s.key_expr), s.kind == zenoh.SampleKind.PUT),
             history=True,
         )
-        publisher = session.declare_publisher(keys.state(robot))
+        publishers = [(session.declare_publisher(keys.state(j)), j, k) for j, k in forged]
         deadline = time.monotonic() + 60
         while not (presence.world and len(presence.ready) == robots):
             if time.monotonic() > deadline:
                 return 1
             time.sleep(0.01)
         time.sleep(0.2)  # its subscribers are matched
-        publisher.put(encode_state(k, robot, np.zeros(3), np.ones(robots, dtype=bool)))
+        for publisher, j, k in publishers:
+            publisher.put(encode_state(k, j, np.zeros(3), np.ones(robots, dtype=bool)))
         print("sent", flush=True)
         _until_term()
     return 0
@@ -198,7 +199,8 @@ def main(argv: list[str]) -> int:
     if role == "squat":
         return _squat(rest[0], rest[1], int(rest[2]))
     if role == "future":
-        return _future(rest[0], rest[1], int(rest[2]), int(rest[3]), int(rest[4]))
+        pairs = [tuple(map(int, pair.split(":"))) for pair in rest[3:]]
+        return _future(rest[0], rest[1], int(rest[2]), pairs)  # type: ignore[arg-type]
     print(f"unknown role {role!r}", file=sys.stderr)
     return 2
 

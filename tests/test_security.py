@@ -873,19 +873,23 @@ def test_a_robots_folder_is_refused_for_another_robot_and_tcp_with_credentials(
     assert not (tmp_path / "w.npz").exists() and not (tmp_path / "l.npz").exists()
 
 
-def test_launcher_with_a_prepared_runs_folder_equals_inprocess(
+def test_the_launchers_router_is_secure_by_default_and_equals_inprocess(
     tmp_path: Path, scenario_file: ScenarioFile, processes: Processes
 ) -> None:
-    folder, run_id, endpoint = _secure_run(tmp_path)
+    """`--router ENDPOINT` and no --insecure: the launcher writes the run's credentials into
+    --credentials DIR (a new folder; without it, a temporary one), starts a secure router on
+    tls/HOST:PORT and every process joins it with its own folder."""
     toml = scenario_file()
-    out = tmp_path / "run.npz"
-    _router(processes, folder, endpoint)
+    out, folder = tmp_path / "run.npz", tmp_path / "creds"
     code, stdout, stderr = processes.run_launcher(
-        *("--scenario", str(toml), "--out", str(out), "--connect", endpoint),
-        *("--credentials", str(folder)),
+        *("--scenario", str(toml), "--out", str(out)),
+        *("--router", f"tcp/127.0.0.1:{free_port()}", "--credentials", str(folder)),
         listen=False,
         timeout_s=60,
     )
     assert code == 0, stderr
-    assert f"run {run_id}" in stdout + stderr or out.exists()
+    assert "note: a secure run: the router listens on tls/127.0.0.1:" in stderr
+    run = credentials.load_run(folder)
+    assert f"run id        {run['run_id']}" in stdout and run["robots"] == 3
+    assert roster.load_member(folder / "robot-2").name == "robot-2"
     assert_same_record(RunRecord.load(out), run_inprocess(load_scenario(toml)))
