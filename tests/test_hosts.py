@@ -33,9 +33,11 @@ from mailboxes import deliver, mailbox_with_neighbours
 from agents.inprocess import run_inprocess
 from agents.runtime.options import AgentOptions
 from world.model.record import RunRecord
-from world.model.scenario_file import load_scenario
+from world.model.scenario_file import default_scenario, load_scenario
 from world.runtime import credentials
-from world.runtime.session import StopRequestedError
+from world.runtime.keys import KeySpace, new_run_id
+from world.runtime.process import World
+from world.runtime.session import StopFlag, StopRequestedError
 
 MEMBER = str(ROOT / "tests" / "secure_member.py")
 
@@ -52,10 +54,13 @@ def test_a_squatted_token_or_a_state_from_the_future_fails_lockstep_within_the_s
     the last step mid-run (and agent 2 one of the run's end, which once made it quit with exit
     0). Either way the world stops after its step timeout (2 s here), names the robots it
     waited for and exits 1; its record says it is incomplete; no agent exits 0."""
-    toml = scenario_file(duration_s=60.0)  # 300 quick steps: the forgery lands mid-run
+    # future: 300 quick steps, so that the forgery lands mid-run; squat: the run never starts,
+    # so the world's own default scenario will do (--robots, for hand-run hosts)
+    toml = scenario_file(duration_s=60.0)
+    scenario = ("--robots", "3", "--duration", "60") if attack == "squat" else ("--scenario", toml)
     out, run_id = tmp_path / "run.npz", f"hold-{attack}-{os.getpid()}"
     world = processes.start(
-        *("-m", "world", "--run-id", run_id, "--listen", endpoint, "--scenario", str(toml)),
+        *("-m", "world", "--run-id", run_id, "--listen", endpoint, *map(str, scenario)),
         *("--out", str(out), "--step-timeout", "2"),
     )
     assert world.stdout is not None
@@ -86,6 +91,24 @@ def test_a_squatted_token_or_a_state_from_the_future_fails_lockstep_within_the_s
             assert "the run ended (states of step 300) while this robot's last step" in agent_err
     outsider.send_signal(signal.SIGTERM)
     finish(outsider, 15)
+
+
+def test_in_real_time_a_robot_that_holds_its_tokens_but_is_silent_is_left_out_until_they_change():
+    """The real-time counterpart of the squatted token: the tick bounds each step, and a roster
+    robot with no report for the gone grace leaves the roster (its neighbours stop waiting for
+    it) until its tokens change (a restarted agent declares them anew)."""
+    keys = KeySpace(new_run_id())
+    world = World(default_scenario(3), keys, StopFlag(), gone_grace_s=0.05)
+    world.roster = np.ones(3, dtype=bool)
+    world.presence.alive.update({0, 1, 2})
+    world.reports = {0: object(), 2: object()}  # type: ignore[dict-item]
+    world._note_silent(0)
+    assert world.dropped == set()
+    time.sleep(0.1)
+    world._note_silent(1)
+    assert world.dropped == {1}
+    world._handle(("presence", keys.ready_robot(1), True), step=2)
+    assert world.dropped == set()
 
 
 @pytest.mark.xfail(
