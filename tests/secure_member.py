@@ -1,10 +1,5 @@
 """One host of the secure topology for tests (`ip netns exec NS python tests/secure_member.py`).
 
-    router DIR LISTEN... : the run's router, and the world as its client over loopback: the world
-        publishes robot 0's state every 50 ms and prints `report <payload>` for each report of
-        robot 0 it receives, until SIGTERM or 20 s.
-    robot DIR ENDPOINT   : robot 0: waits for a state, answers with a report, prints `state
-        <payload>`; exit 0 once it saw a state, 1 after 10 s without one.
     outsider ENDPOINT CA : no credentials (optionally the run's CA certificate, as a leak would
         give): tries to open a session by tcp/ and by tls/ without a certificate; prints one JSON
         line {"opened": [...], "received": n}; exit 0.
@@ -36,51 +31,6 @@ from world.runtime.session import Presence, session_config
 from world.runtime.wire import encode_state
 
 START_TIMEOUT_S = 10.0
-
-
-def _router(directory: str, listen: list[str]) -> int:
-    stop = []
-    signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
-    router = members.load_member(f"{directory}/router")
-    world = members.load_member(f"{directory}/world")
-    keys = world.keys
-    loopback = [e for e in listen if e.startswith("tls/127.0.0.1:")]
-    with zenoh.open(secure_config.zenoh_config(secure_config.router_settings(router, listen))):
-        settings = secure_config.client_settings(world, loopback, connect_timeout_s=START_TIMEOUT_S)
-        with zenoh.open(secure_config.zenoh_config(settings)) as session:
-            session.declare_subscriber(
-                keys.report(0),
-                lambda s: print(f"report {s.payload.to_bytes().decode()}", flush=True),
-            )
-            publisher = session.declare_publisher(keys.state(0))
-            print("ready", flush=True)
-            deadline = time.monotonic() + 20.0
-            n = 0
-            while not stop and time.monotonic() < deadline:
-                publisher.put(f"state-{n}".encode())
-                n += 1
-                time.sleep(0.05)
-    return 0
-
-
-def _robot(directory: str, endpoint: str) -> int:
-    robot = members.load_member(f"{directory}/robot-0")
-    keys = robot.keys
-    settings = secure_config.client_settings(robot, [endpoint], connect_timeout_s=START_TIMEOUT_S)
-    seen: list[bytes] = []
-    with zenoh.open(secure_config.zenoh_config(settings)) as session:
-        report = session.declare_publisher(keys.report(0))
-        session.declare_subscriber(keys.state(0), lambda s: seen.append(s.payload.to_bytes()))
-        deadline = time.monotonic() + START_TIMEOUT_S
-        while not seen and time.monotonic() < deadline:
-            time.sleep(0.02)
-        if not seen:
-            return 1
-        print(f"state {seen[0].decode()}", flush=True)
-        for _ in range(10):  # the world may see the publisher's first put before subscribing
-            report.put(b"from-robot-0")
-            time.sleep(0.05)
-    return 0
 
 
 def _outsider(endpoint: str, ca: str) -> int:
@@ -188,10 +138,6 @@ def _future(peer: str, run_id: str, robots: int, forged: list[tuple[int, int]]) 
 def main(argv: list[str]) -> int:
     zenoh.init_log_from_env_or("error")
     role, *rest = argv
-    if role == "router":
-        return _router(rest[0], rest[1:])
-    if role == "robot":
-        return _robot(rest[0], rest[1])
     if role == "outsider":
         return _outsider(rest[0], rest[1])
     if role == "watch":

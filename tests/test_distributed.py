@@ -181,8 +181,9 @@ def test_sigint_to_the_group_stops_every_process_and_leaves_a_complete_record(
     scenario = load_scenario(toml)
     assert 3 <= steps < scenario.step_count
     assert f"record of {steps} steps" in stderr.text
+    assert str(record.incomplete) == "stopped by SIGINT"  # the steps done, and why no more
     reference = run_inprocess(with_overrides(scenario, duration_s=steps * scenario.run.dt_s))
-    assert_same_record(record, reference, ignore=frozenset({"scenario"}))
+    assert_same_record(record, reference, ignore=frozenset({"scenario", "incomplete"}))
 
 
 def test_a_killed_agent_is_named_and_the_launcher_exits_nonzero(

@@ -6,6 +6,7 @@ numbered ahead)."""
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import shutil
 import signal
@@ -141,11 +142,11 @@ def test_a_best_numbered_two_ahead_does_not_hold_a_lockstep_round_for_good() -> 
 
     worker = threading.Thread(target=round_2, daemon=True)
     worker.start()
-    worker.join(timeout=2.0)
+    worker.join(timeout=0.5)
     if worker.is_alive():
         mailbox.stop.signal = signal.SIGTERM  # end the round that waits for good
         worker.join(timeout=2.0)
-    assert done, "round 2 still waited for robot 1's best 2 after 2 s"
+    assert done, "round 2 still waited for robot 1's best 2 after 0.5 s"
 
 
 def test_the_router_killed_in_lockstep_fails_the_run_naming_it(
@@ -292,11 +293,19 @@ def test_lockstep_across_hosts_with_a_link_down_for_half_a_second_equals_inproce
     hosts: dict[str, str], tmp_path: Path, scenario_file: ScenarioFile, processes: Processes
 ) -> None:
     """Router, world and agents each in their own namespace, in the secure topology; the agents'
-    link down for 0.5 s mid-run: the run completes bit-identical to the in-process run."""
+    link down for 0.5 s mid-run: the run completes bit-identical to the in-process run. An
+    outsider in a fourth namespace, which reaches the router's port, with the run's CA
+    certificate (as a leak would give) but no credentials, opens no session by tcp/ or tls/:
+    it reads nothing and publishes nothing."""
     run = Hosts(hosts, processes, tmp_path)
     toml = scenario_file(duration_s=30.0)
     out = tmp_path / "run.npz"
     run.router()
+    host, port = hosts["ip-b"], run.port
+    connect = f"import socket; socket.create_connection(({host!r}, {port}), timeout=2).close()"
+    reach = run.start("b", "-c", connect)
+    ca = str(run.folder / "router" / "ca.pem")
+    outsider = run.start("b", MEMBER, "outsider", f"tls/{host}:{port}", ca)
     watcher = run.watcher()
     world = run.member("w", "world", "world", "--scenario", str(toml), "--out", str(out))
     agents = [run.member("a", f"robot-{j}", "agents", "--robot", str(j)) for j in range(3)]
@@ -312,6 +321,10 @@ def test_lockstep_across_hosts_with_a_link_down_for_half_a_second_equals_inproce
         agent_code, _, agent_err = finish(agent, 30)
         assert agent_code == 0, agent_err
     assert_same_record(RunRecord.load(out), reference)
+    assert finish(reach, 20)[0] == 0  # so the refusal is the credentials' doing
+    outsider_code, outsider_out, outsider_err = finish(outsider, 30)
+    assert outsider_code == 0, outsider_err
+    assert json.loads(outsider_out) == {"opened": [], "received": 0}
 
 
 def test_realtime_across_hosts_a_long_cut_then_the_router_killed_restarted_and_lost(

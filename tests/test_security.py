@@ -1,12 +1,10 @@
 """The secure topology (world/runtime/credentials.py, access.py, secure_config.py): generated
-credentials, the router's mTLS + usrpwd + default-deny ACL, and who can reach what, on loopback
-and across network namespaces; then the project's own processes in a secure run."""
+credentials, the router's mTLS + usrpwd + default-deny ACL, and who can reach what on loopback;
+then the project's own processes in a secure run (across network namespaces: test_hosts.py)."""
 
 from __future__ import annotations
 
 import json
-import os
-import shutil
 import stat
 import subprocess
 import sys
@@ -641,122 +639,6 @@ def test_tls_checks_the_routers_name_or_ip(tmp_path: Path) -> None:
             world, [f"tls/localhost:{port}"], connect_timeout_s=1
         )
         zenoh.open(secure_config.zenoh_config(by_name)).close()
-
-
-# ---------------------------------------------------------------------------------------------
-# Network namespaces as hosts: the router's, a robot's and an outsider's
-
-
-def _ip(*args: str) -> None:
-    subprocess.run(["ip", *args], check=True, capture_output=True, timeout=10)
-
-
-@pytest.fixture
-def hosts() -> Iterator[dict[str, str]]:
-    """Three namespaces: the router's `r`, robot 0's `a` and an outsider's `o`, each joined to
-    `r` by a veth pair (10.77.1.0/30 for a, 10.77.2.0/30 for o). Deleted afterwards."""
-    if os.geteuid() != 0 or shutil.which("ip") is None:
-        pytest.skip("network namespaces need root and iproute2")
-    tag = f"{os.getpid() % 100000}"
-    names = {"r": f"ccsec-r-{tag}", "a": f"ccsec-a-{tag}", "o": f"ccsec-o-{tag}"}
-    try:
-        _ip("netns", "add", names["r"])
-    except (subprocess.CalledProcessError, OSError) as exc:
-        pytest.skip(f"ip netns unavailable: {exc}")
-    try:
-        for ns in ("a", "o"):
-            _ip("netns", "add", names[ns])
-        for i, ns in enumerate(("a", "o"), start=1):
-            outer, inner = f"ccs{tag}r{ns}", f"ccs{tag}{ns}"
-            _ip(
-                "link",
-                "add",
-                outer,
-                "netns",
-                names["r"],
-                "type",
-                "veth",
-                "peer",
-                "name",
-                inner,
-                "netns",
-                names[ns],
-            )
-            _ip("-n", names["r"], "addr", "add", f"10.77.{i}.1/30", "dev", outer)
-            _ip("-n", names[ns], "addr", "add", f"10.77.{i}.2/30", "dev", inner)
-            _ip("-n", names["r"], "link", "set", outer, "up")
-            _ip("-n", names[ns], "link", "set", inner, "up")
-        for ns in names.values():
-            _ip("-n", ns, "link", "set", "lo", "up")
-        yield names
-    finally:
-        for ns in names.values():  # deleting a namespace deletes its veth ends
-            subprocess.run(["ip", "netns", "del", ns], capture_output=True, timeout=10)
-
-
-def _in_ns(ns: str, *args: str) -> subprocess.Popen[str]:
-    return subprocess.Popen(
-        [
-            "ip",
-            "netns",
-            "exec",
-            ns,
-            sys.executable,
-            str(ROOT / "tests" / "secure_member.py"),
-            *args,
-        ],
-        cwd=ROOT,
-        env={**ENV, "RUST_LOG": "error"},
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-
-
-def test_across_namespaces_mtls_works_and_an_outsider_is_refused(
-    hosts: dict[str, str], tmp_path: Path
-) -> None:
-    folders = credentials.prepare(
-        tmp_path / "c", RUN, 1, hosts=["10.77.1.1", "10.77.2.1", "127.0.0.1"]
-    )
-    directory = str(folders["router"].parent)
-    listen = ["tls/10.77.1.1:7447", "tls/10.77.2.1:7447", "tls/127.0.0.1:7447"]
-    router = _in_ns(hosts["r"], "router", directory, *listen)
-    try:
-        assert router.stdout is not None
-        assert router.stdout.readline().strip() == "ready", router.stderr.read()
-        # the outsider reaches the router's port (so a refusal is the credentials' doing)
-        reach = subprocess.run(
-            [
-                "ip",
-                "netns",
-                "exec",
-                hosts["o"],
-                sys.executable,
-                "-c",
-                "import socket; socket.create_connection(('10.77.2.1', 7447), timeout=2).close()",
-            ],
-            capture_output=True,
-            timeout=20,
-        )
-        assert reach.returncode == 0, reach.stderr
-        outsider = _in_ns(
-            hosts["o"], "outsider", "tls/10.77.2.1:7447", str(folders["router"] / "ca.pem")
-        )
-        robot = _in_ns(hosts["a"], "robot", directory, "tls/10.77.1.1:7447")
-        robot_out, robot_err = robot.communicate(timeout=30)
-        outsider_out, outsider_err = outsider.communicate(timeout=30)
-        assert robot.returncode == 0, robot_err
-        assert robot_out.startswith("state state-"), robot_out
-        assert json.loads(outsider_out) == {"opened": [], "received": 0}, outsider_err
-    finally:
-        router.terminate()
-        try:
-            world_out, _ = router.communicate(timeout=15)
-        except subprocess.TimeoutExpired:
-            router.kill()
-            world_out, _ = router.communicate()
-    assert "report from-robot-0" in world_out  # and the robot's report came back
 
 
 # ---------------------------------------------------------------------------------------------

@@ -450,7 +450,7 @@ def run_world(
         f"{world.mode}; waiting for the agents",
         flush=True,
     )
-    code, incomplete = EXIT_OK, "stopped before step 0"
+    code, incomplete = EXIT_OK, "the world stopped on an unexpected error"
     try:
         with closing(session, log):
             world.run(session, startup_timeout_s=startup_timeout_s)
