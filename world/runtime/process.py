@@ -3,15 +3,16 @@
 Each step the world publishes every robot's state at t_k with the step's roster (the robots
 whose `ready` token it holds), collects the roster's reports, advances the plant by dt and
 publishes the step's telemetry. lockstep: it waits until every roster robot that is still alive
-has reported. realtime: the world ticks at t0 + k dt on the wall clock; step k's states go out
-at its tick (step 0's a lead-in, default one period, before it, while the robots stand still
-and their controllers make the first plan) and its reports must arrive before t0 + (k + 1) dt. An
-agent that reports at its safe stop and goes on refining marks that report not final, and its
-final one, if in by then, replaces it. A robot without a report (dead, frozen, late, or outside
-the roster) follows the tail of its last plan, then stands still (v = omega = 0). The record is
-built from the same arrays as the in-process loop's, so a lockstep run without faults is the
-same record whatever the transport. After the last step the world publishes the states at t_K
-(the agents' signal to leave) and waits briefly for them to go.
+has reported, at most a step timeout (then it fails the run). realtime: the world ticks at t0 +
+k dt on the wall clock; step k's states go out at its tick (step 0's a lead-in, default one
+period, before it, while the robots stand still and their controllers make the first plan) and
+its reports must arrive before t0 + (k + 1) dt. An agent that reports at its safe stop and goes
+on refining marks that report not final, and its final one, if in by then, replaces it. A robot
+without a report (dead, frozen, late, or outside the roster) follows the tail of its last plan,
+then stands still (v = omega = 0). The record is built from the same arrays as the in-process
+loop's, so a lockstep run without faults is the same record whatever the transport. After the
+last step the world publishes the states at t_K (the agents' signal to leave) and waits briefly
+for them to go.
 """
 
 from __future__ import annotations
