@@ -1,13 +1,15 @@
 """One host of the secure topology for tests (`ip netns exec NS python tests/secure_member.py`).
 
-    router DIR LISTEN... : the run's router, and the world as its client over loopback: the world
-        publishes robot 0's state every 50 ms and prints `report <payload>` for each report of
-        robot 0 it receives, until SIGTERM or 20 s.
-    robot DIR ENDPOINT   : robot 0: waits for a state, answers with a report, prints `state
-        <payload>`; exit 0 once it saw a state, 1 after 10 s without one.
     outsider ENDPOINT CA : no credentials (optionally the run's CA certificate, as a leak would
         give): tries to open a session by tcp/ and by tls/ without a certificate; prints one JSON
         line {"opened": [...], "received": n}; exit 0.
+    watch DIR ENDPOINT ROBOTS : the launcher's member: prints `ready` once the world and every
+        robot hold their tokens, then `step <n>` for the n-th telemetry message, until SIGTERM.
+    squat PEER RUN ROBOT : an open run's outsider (peer mode): holds robot ROBOT's alive and
+        ready tokens, prints `holding`, until SIGTERM.
+    future PEER RUN ROBOTS J:K... : an open run's outsider: once the world and every robot are
+        there, publishes one well-formed state of step K for each robot J (a state from the
+        future; K = the step count is the run's end), prints `sent`, then stays until SIGTERM.
 
 Every session is opened in this process (a process lives in one network namespace; nothing is
 forked after zenoh.open) and closed before it exits.
@@ -20,56 +22,15 @@ import signal
 import sys
 import time
 
+import numpy as np
 import zenoh
 
 from world.runtime import members, secure_config
+from world.runtime.keys import KeySpace
+from world.runtime.session import Presence, session_config
+from world.runtime.wire import encode_state
 
 START_TIMEOUT_S = 10.0
-
-
-def _router(directory: str, listen: list[str]) -> int:
-    stop = []
-    signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
-    router = members.load_member(f"{directory}/router")
-    world = members.load_member(f"{directory}/world")
-    keys = world.keys
-    loopback = [e for e in listen if e.startswith("tls/127.0.0.1:")]
-    with zenoh.open(secure_config.zenoh_config(secure_config.router_settings(router, listen))):
-        settings = secure_config.client_settings(world, loopback, connect_timeout_s=START_TIMEOUT_S)
-        with zenoh.open(secure_config.zenoh_config(settings)) as session:
-            session.declare_subscriber(
-                keys.report(0),
-                lambda s: print(f"report {s.payload.to_bytes().decode()}", flush=True),
-            )
-            publisher = session.declare_publisher(keys.state(0))
-            print("ready", flush=True)
-            deadline = time.monotonic() + 20.0
-            n = 0
-            while not stop and time.monotonic() < deadline:
-                publisher.put(f"state-{n}".encode())
-                n += 1
-                time.sleep(0.05)
-    return 0
-
-
-def _robot(directory: str, endpoint: str) -> int:
-    robot = members.load_member(f"{directory}/robot-0")
-    keys = robot.keys
-    settings = secure_config.client_settings(robot, [endpoint], connect_timeout_s=START_TIMEOUT_S)
-    seen: list[bytes] = []
-    with zenoh.open(secure_config.zenoh_config(settings)) as session:
-        report = session.declare_publisher(keys.report(0))
-        session.declare_subscriber(keys.state(0), lambda s: seen.append(s.payload.to_bytes()))
-        deadline = time.monotonic() + START_TIMEOUT_S
-        while not seen and time.monotonic() < deadline:
-            time.sleep(0.02)
-        if not seen:
-            return 1
-        print(f"state {seen[0].decode()}", flush=True)
-        for _ in range(10):  # the world may see the publisher's first put before subscribing
-            report.put(b"from-robot-0")
-            time.sleep(0.05)
-    return 0
 
 
 def _outsider(endpoint: str, ca: str) -> int:
@@ -103,15 +64,89 @@ def _outsider(endpoint: str, ca: str) -> int:
     return 0
 
 
+def _until_term() -> None:
+    stop: list[int] = []
+    signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
+    while not stop:
+        time.sleep(0.05)
+
+
+def _watch(directory: str, endpoint: str, robots: int) -> int:
+    launcher = members.load_member(f"{directory}/launcher")
+    keys = launcher.keys
+    settings = secure_config.client_settings(launcher, [endpoint], connect_timeout_s=30)
+    presence = Presence(keys)
+    steps = [0]
+
+    def on_token(sample: zenoh.Sample) -> None:
+        presence.update(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+        if presence.world and len(presence.ready) == robots and not steps[0]:
+            print("ready", flush=True)
+
+    def on_telemetry(sample: zenoh.Sample) -> None:
+        steps[0] += 1
+        print(f"step {steps[0]}", flush=True)
+
+    with zenoh.open(secure_config.zenoh_config(settings)) as session:
+        session.liveliness().declare_subscriber(keys.presence(), on_token, history=True)
+        session.declare_subscriber(keys.telemetry(), on_telemetry)
+        _until_term()
+    return 0
+
+
+def _open_peer(peer: str) -> zenoh.Session:
+    return zenoh.open(session_config(mode="peer", connect=[peer]))
+
+
+def _squat(peer: str, run_id: str, robot: int) -> int:
+    keys = KeySpace(run_id)
+    with _open_peer(peer) as session:
+        tokens = [
+            session.liveliness().declare_token(keys.alive_robot(robot)),
+            session.liveliness().declare_token(keys.ready_robot(robot)),
+        ]
+        print("holding", flush=True)
+        _until_term()
+        for t in tokens:
+            t.undeclare()
+    return 0
+
+
+def _future(peer: str, run_id: str, robots: int, forged: list[tuple[int, int]]) -> int:
+    keys = KeySpace(run_id)
+    presence = Presence(keys)
+    with _open_peer(peer) as session:
+        session.liveliness().declare_subscriber(
+            keys.presence(),
+            lambda s: presence.update(str(s.key_expr), s.kind == zenoh.SampleKind.PUT),
+            history=True,
+        )
+        publishers = [(session.declare_publisher(keys.state(j)), j, k) for j, k in forged]
+        deadline = time.monotonic() + 60
+        while not (presence.world and len(presence.ready) == robots):
+            if time.monotonic() > deadline:
+                return 1
+            time.sleep(0.01)
+        time.sleep(0.2)  # its subscribers are matched
+        for publisher, j, k in publishers:
+            publisher.put(encode_state(k, j, np.zeros(3), np.ones(robots, dtype=bool)))
+        print("sent", flush=True)
+        _until_term()
+    return 0
+
+
 def main(argv: list[str]) -> int:
     zenoh.init_log_from_env_or("error")
     role, *rest = argv
-    if role == "router":
-        return _router(rest[0], rest[1:])
-    if role == "robot":
-        return _robot(rest[0], rest[1])
     if role == "outsider":
         return _outsider(rest[0], rest[1])
+    if role == "watch":
+        return _watch(rest[0], rest[1], int(rest[2]))
+    if role == "squat":
+        return _squat(rest[0], rest[1], int(rest[2]))
+    if role == "future":
+        pairs = [tuple(map(int, pair.split(":"))) for pair in rest[3:]]
+        return _future(rest[0], rest[1], int(rest[2]), pairs)  # type: ignore[arg-type]
     print(f"unknown role {role!r}", file=sys.stderr)
     return 2
 

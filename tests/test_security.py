@@ -1,12 +1,10 @@
 """The secure topology (world/runtime/credentials.py, access.py, secure_config.py): generated
-credentials, the router's mTLS + usrpwd + default-deny ACL, and who can reach what, on loopback
-and across network namespaces; then the project's own processes in a secure run."""
+credentials, the router's mTLS + usrpwd + default-deny ACL, and who can reach what on loopback;
+then the project's own processes in a secure run (across network namespaces: test_hosts.py)."""
 
 from __future__ import annotations
 
 import json
-import os
-import shutil
 import stat
 import subprocess
 import sys
@@ -644,122 +642,6 @@ def test_tls_checks_the_routers_name_or_ip(tmp_path: Path) -> None:
 
 
 # ---------------------------------------------------------------------------------------------
-# Network namespaces as hosts: the router's, a robot's and an outsider's
-
-
-def _ip(*args: str) -> None:
-    subprocess.run(["ip", *args], check=True, capture_output=True, timeout=10)
-
-
-@pytest.fixture
-def hosts() -> Iterator[dict[str, str]]:
-    """Three namespaces: the router's `r`, robot 0's `a` and an outsider's `o`, each joined to
-    `r` by a veth pair (10.77.1.0/30 for a, 10.77.2.0/30 for o). Deleted afterwards."""
-    if os.geteuid() != 0 or shutil.which("ip") is None:
-        pytest.skip("network namespaces need root and iproute2")
-    tag = f"{os.getpid() % 100000}"
-    names = {"r": f"ccsec-r-{tag}", "a": f"ccsec-a-{tag}", "o": f"ccsec-o-{tag}"}
-    try:
-        _ip("netns", "add", names["r"])
-    except (subprocess.CalledProcessError, OSError) as exc:
-        pytest.skip(f"ip netns unavailable: {exc}")
-    try:
-        for ns in ("a", "o"):
-            _ip("netns", "add", names[ns])
-        for i, ns in enumerate(("a", "o"), start=1):
-            outer, inner = f"ccs{tag}r{ns}", f"ccs{tag}{ns}"
-            _ip(
-                "link",
-                "add",
-                outer,
-                "netns",
-                names["r"],
-                "type",
-                "veth",
-                "peer",
-                "name",
-                inner,
-                "netns",
-                names[ns],
-            )
-            _ip("-n", names["r"], "addr", "add", f"10.77.{i}.1/30", "dev", outer)
-            _ip("-n", names[ns], "addr", "add", f"10.77.{i}.2/30", "dev", inner)
-            _ip("-n", names["r"], "link", "set", outer, "up")
-            _ip("-n", names[ns], "link", "set", inner, "up")
-        for ns in names.values():
-            _ip("-n", ns, "link", "set", "lo", "up")
-        yield names
-    finally:
-        for ns in names.values():  # deleting a namespace deletes its veth ends
-            subprocess.run(["ip", "netns", "del", ns], capture_output=True, timeout=10)
-
-
-def _in_ns(ns: str, *args: str) -> subprocess.Popen[str]:
-    return subprocess.Popen(
-        [
-            "ip",
-            "netns",
-            "exec",
-            ns,
-            sys.executable,
-            str(ROOT / "tests" / "secure_member.py"),
-            *args,
-        ],
-        cwd=ROOT,
-        env={**ENV, "RUST_LOG": "error"},
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-
-
-def test_across_namespaces_mtls_works_and_an_outsider_is_refused(
-    hosts: dict[str, str], tmp_path: Path
-) -> None:
-    folders = credentials.prepare(
-        tmp_path / "c", RUN, 1, hosts=["10.77.1.1", "10.77.2.1", "127.0.0.1"]
-    )
-    directory = str(folders["router"].parent)
-    listen = ["tls/10.77.1.1:7447", "tls/10.77.2.1:7447", "tls/127.0.0.1:7447"]
-    router = _in_ns(hosts["r"], "router", directory, *listen)
-    try:
-        assert router.stdout is not None
-        assert router.stdout.readline().strip() == "ready", router.stderr.read()
-        # the outsider reaches the router's port (so a refusal is the credentials' doing)
-        reach = subprocess.run(
-            [
-                "ip",
-                "netns",
-                "exec",
-                hosts["o"],
-                sys.executable,
-                "-c",
-                "import socket; socket.create_connection(('10.77.2.1', 7447), timeout=2).close()",
-            ],
-            capture_output=True,
-            timeout=20,
-        )
-        assert reach.returncode == 0, reach.stderr
-        outsider = _in_ns(
-            hosts["o"], "outsider", "tls/10.77.2.1:7447", str(folders["router"] / "ca.pem")
-        )
-        robot = _in_ns(hosts["a"], "robot", directory, "tls/10.77.1.1:7447")
-        robot_out, robot_err = robot.communicate(timeout=30)
-        outsider_out, outsider_err = outsider.communicate(timeout=30)
-        assert robot.returncode == 0, robot_err
-        assert robot_out.startswith("state state-"), robot_out
-        assert json.loads(outsider_out) == {"opened": [], "received": 0}, outsider_err
-    finally:
-        router.terminate()
-        try:
-            world_out, _ = router.communicate(timeout=15)
-        except subprocess.TimeoutExpired:
-            router.kill()
-            world_out, _ = router.communicate()
-    assert "report from-robot-0" in world_out  # and the robot's report came back
-
-
-# ---------------------------------------------------------------------------------------------
 # The project's processes in a secure run on loopback: router, world and agents hand-run, each
 # with its member's folder, and the launcher given the run's folder
 
@@ -858,9 +740,10 @@ def test_a_robots_folder_is_refused_for_another_robot_and_tcp_with_credentials(
             *("-m", "scripts.launch", "--robots", "5", "--out", str(tmp_path / "l.npz")),
             *("--connect", endpoint, "--credentials", str(folder)),
         ),
-        "its router": (
-            *("-m", "scripts.launch", "--robots", "3", "--out", str(tmp_path / "l.npz")),
-            *("--router", endpoint, "--credentials", str(folder)),
+        "admits anyone who reaches it": (*("-m", "world.router", "--listen", "tcp/0.0.0.0:7447"),),
+        "--lease: must be in": (
+            *("-m", "world.router", "--listen", endpoint, "--lease", "nan"),
+            *("--credentials", str(folder / "router")),
         ),
     }
     started = {what: processes.start(*argv) for what, argv in cases.items()}
@@ -872,19 +755,23 @@ def test_a_robots_folder_is_refused_for_another_robot_and_tcp_with_credentials(
     assert not (tmp_path / "w.npz").exists() and not (tmp_path / "l.npz").exists()
 
 
-def test_launcher_with_a_prepared_runs_folder_equals_inprocess(
+def test_the_launchers_router_is_secure_by_default_and_equals_inprocess(
     tmp_path: Path, scenario_file: ScenarioFile, processes: Processes
 ) -> None:
-    folder, run_id, endpoint = _secure_run(tmp_path)
+    """`--router ENDPOINT` and no --insecure: the launcher writes the run's credentials into
+    --credentials DIR (a new folder; without it, a temporary one), starts a secure router on
+    tls/HOST:PORT and every process joins it with its own folder."""
     toml = scenario_file()
-    out = tmp_path / "run.npz"
-    _router(processes, folder, endpoint)
+    out, folder = tmp_path / "run.npz", tmp_path / "creds"
     code, stdout, stderr = processes.run_launcher(
-        *("--scenario", str(toml), "--out", str(out), "--connect", endpoint),
-        *("--credentials", str(folder)),
+        *("--scenario", str(toml), "--out", str(out)),
+        *("--router", f"tcp/127.0.0.1:{free_port()}", "--credentials", str(folder)),
         listen=False,
         timeout_s=60,
     )
     assert code == 0, stderr
-    assert f"run {run_id}" in stdout + stderr or out.exists()
+    assert "note: a secure run: the router listens on tls/127.0.0.1:" in stderr
+    run = credentials.load_run(folder)
+    assert f"run id        {run['run_id']}" in stdout and run["robots"] == 3
+    assert roster.load_member(folder / "robot-2").name == "robot-2"
     assert_same_record(RunRecord.load(out), run_inprocess(load_scenario(toml)))
