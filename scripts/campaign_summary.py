@@ -265,7 +265,7 @@ def _seed(record: RunRecord) -> int:
 def format_table(cases: list[dict[str, Any]]) -> str:
     """The summary as a fixed-width table for the terminal."""
     header = (
-        f"{'case':<16} {'runs':>4} {'E_T mean':>9} {'std':>7} {'min':>7} {'max':>7} "
+        f"{'case':<21} {'runs':>4} {'E_T mean':>9} {'std':>7} {'min':>7} {'max':>7} "
         f"{'conv':>5} {'held':>5} {'settled':>7} {'|dw| max':>8} {'|dv| max':>8} "
         f"{'win mean':>9} {'win max':>8} {'reach s':>11} {'ms/step':>8} {'p99 ms':>7}"
     )
@@ -273,7 +273,7 @@ def format_table(cases: list[dict[str, Any]]) -> str:
     for c in cases:
         reach = "/".join("-" if v is None else f"{v:.1f}" for v in c["reach_s_mean"])
         lines.append(
-            f"{c['case']:<16} {c['runs']:>4} {c['E_T_mean']:>9.4f} {c['E_T_std']:>7.4f} "
+            f"{c['case']:<21} {c['runs']:>4} {c['E_T_mean']:>9.4f} {c['E_T_std']:>7.4f} "
             f"{c['E_T_min']:>7.4f} {c['E_T_max']:>7.4f} {c['converged']:>2}/{c['runs']:<2} "
             f"{c['held']:>2}/{c['runs']:<2} {c['settled']:>4}/{c['runs']:<2} "
             f"{c['omega_change_max']:>8.4f} {c['v_change_max']:>8.4f} "
