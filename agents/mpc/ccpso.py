@@ -15,7 +15,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agents.mpc.kernels import KernelSearch, KernelSwarm, generation_batch, rollout_batch
+from agents.mpc.kernels import (
+    KernelSearch,
+    KernelSwarm,
+    generation_batch,
+    kernel_work,
+    rollout_batch,
+)
 from agents.mpc.problem import StepProblem, finish_step
 from agents.mpc.solver import Exchange, StepTiming, shifted_plan
 from world.model.scenario import CcpsoConfig, Scenario
@@ -65,6 +71,15 @@ class Swarm:
                 self.global_ok,
             )
         )
+
+    def kernel_work(self, width: int) -> tuple:
+        """The compiled generation's work arrays for this swarm (a KernelWork for K = width
+        neighbour slots), allocated on its first generation rather than on every one."""
+        work = self.__dict__.get("_kernel_work")
+        if work is None or work[1].shape[1] != width:
+            batch, particles, steps = self.position.shape[:3]
+            work = self.__dict__["_kernel_work"] = kernel_work(batch, particles, width, steps)
+        return work
 
 
 def kernel_search(problem: StepProblem, config: CcpsoConfig) -> tuple:
@@ -132,6 +147,7 @@ def run_generation(
         random_pair,
         inertia,
         config.reevaluate_bests and swarm.generation > 0,
+        swarm.kernel_work(nbr_plans.shape[1]),
     )
     swarm.generation += 1
 
@@ -182,8 +198,11 @@ class CcpsoSearch:
         for generation in range(swarm.generation + 1, self.config.generations + 1):
             if stop_early is not None and generation > 1 and stop_early(generation):
                 break
-            for row, rng in enumerate(rngs):
-                rng.random(out=pair[row])
+            if len(rngs) == 1:  # a fresh array is drawn faster than into `out`, same bits
+                pair = rngs[0].random(self.pair.shape)
+            else:
+                for row, rng in enumerate(rngs):
+                    rng.random(out=pair[row])
             run_generation(
                 self.problem, swarm, self.nbr_plans, self.config, pair, self.kernel_search
             )

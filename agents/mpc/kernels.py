@@ -44,6 +44,31 @@ def rollout_plan(state, plan, dt, x, y, theta, cos_theta, sin_theta):
 
 
 @njit(cache=True)
+def _rollout_from(state, cos0, sin0, plan, dt, x, y, theta, cos_theta, sin_theta):
+    """rollout_plan's numbers, given cos and sin of state[2] (the same for every particle of a
+    step), with the running values in registers: the same operations in the same order."""
+    steps = plan.shape[0]
+    x_m, y_m, theta_m, c, s = state[0], state[1], state[2], cos0, sin0
+    x[0] = x_m
+    y[0] = y_m
+    theta[0] = theta_m
+    cos_theta[0] = c
+    sin_theta[0] = s
+    for m in range(steps):
+        v = plan[m, 0]
+        theta_m = theta_m + plan[m, 1] * dt
+        x_m = x_m + v * dt * c
+        y_m = y_m + v * dt * s
+        c = math.cos(theta_m)
+        s = math.sin(theta_m)
+        theta[m + 1] = theta_m
+        x[m + 1] = x_m
+        y[m + 1] = y_m
+        cos_theta[m + 1] = c
+        sin_theta[m + 1] = s
+
+
+@njit(cache=True)
 def _rollout_tail(plan, dt, x, y, theta, cos_theta, sin_theta, first):
     """Redo a rollout after plan[first, 1] changed: theta from first + 1 on, x, y from first + 2.
 
@@ -66,7 +91,27 @@ def _scratch(steps):
 
 @njit(cache=True)
 def _repair_one(plan, target, dt, omega_max, at_target_m, x, y, cos_theta, sin_theta):
-    """Repair plan (N, 2) in place, given its rollout; returns (ok, stages).
+    """Repair plan (N, 2) in place, given its rollout; returns (ok, stages)."""
+    return _repair_turned(
+        plan,
+        target,
+        dt,
+        omega_max,
+        at_target_m,
+        x,
+        y,
+        cos_theta,
+        sin_theta,
+        math.cos(omega_max * dt),
+        math.sin(omega_max * dt),
+    )
+
+
+@njit(cache=True)
+def _repair_turned(
+    plan, target, dt, omega_max, at_target_m, x, y, cos_theta, sin_theta, cos_sat, sin_sat
+):
+    """_repair_one with cos and sin of omega_max dt given (once per generation, not per plan).
 
     See repair_plans_numpy for the geometry. Angles are handled as unit vectors: the turn to a
     root is one atan2 of (cross, dot) with the current heading, and the tail turns by products
@@ -77,8 +122,6 @@ def _repair_one(plan, target, dt, omega_max, at_target_m, x, y, cos_theta, sin_t
     end_y = y[steps]
     if math.hypot(target[0] - end_x, target[1] - end_y) <= at_target_m:
         return True, 0
-    cos_sat = math.cos(omega_max * dt)
-    sin_sat = math.sin(omega_max * dt)
     cos_tail = 1.0  # cos and sin of S = sum_{n >= m} omega_n dt
     sin_tail = 0.0
     for m in range(steps, 0, -1):
@@ -299,26 +342,47 @@ def neighbourhood_batch(
     ref_xy (B, N + 1, 2); mu (B,); own_offset (B, N + 1, 2); writes desired (B, N + 1, 2) and
     nbr_theta (B, K, N + 1). Neighbours are summed in slot order.
     """
-    batch, width, steps = nbr_plans.shape[0], nbr_plans.shape[1], nbr_plans.shape[2]
-    work = _scratch(steps)
+    work = _scratch(nbr_plans.shape[2])
+    terms = (nbr_state, nbr_weight, nbr_offset, ref_xy, mu, own_offset, dt)
+    for b in range(nbr_plans.shape[0]):
+        _neighbourhood_row(b, nbr_plans, terms, desired, nbr_theta, work)
+
+
+@njit(cache=True)
+def _neighbourhood_row(b, nbr_plans, terms, desired, nbr_theta, work):
+    """Row b of neighbourhood_batch; terms: (nbr_state, nbr_weight, nbr_offset, ref_xy, mu,
+    own_offset, dt); work: (5, N + 1) scratch."""
+    nbr_state, nbr_weight, nbr_offset, ref_xy, mu, own_offset, dt = terms
+    width, steps = nbr_plans.shape[1], nbr_plans.shape[2]
     x, y, theta, cos_theta, sin_theta = work[0], work[1], work[2], work[3], work[4]
-    for b in range(batch):
-        gain = mu[b]
-        for k in range(width):
-            gain += nbr_weight[b, k]
+    gain = mu[b]
+    for k in range(width):
+        gain += nbr_weight[b, k]
+    for m in range(steps + 1):
+        desired[b, m, 0] = mu[b] * ref_xy[b, m, 0]
+        desired[b, m, 1] = mu[b] * ref_xy[b, m, 1]
+    for k in range(width):
+        rollout_plan(nbr_state[b, k], nbr_plans[b, k], dt, x, y, theta, cos_theta, sin_theta)
+        w = nbr_weight[b, k]
         for m in range(steps + 1):
-            desired[b, m, 0] = mu[b] * ref_xy[b, m, 0]
-            desired[b, m, 1] = mu[b] * ref_xy[b, m, 1]
-        for k in range(width):
-            rollout_plan(nbr_state[b, k], nbr_plans[b, k], dt, x, y, theta, cos_theta, sin_theta)
-            w = nbr_weight[b, k]
-            for m in range(steps + 1):
-                nbr_theta[b, k, m] = theta[m]
-                desired[b, m, 0] += w * (x[m] - nbr_offset[b, k, m, 0])
-                desired[b, m, 1] += w * (y[m] - nbr_offset[b, k, m, 1])
-        for m in range(steps + 1):
-            desired[b, m, 0] = desired[b, m, 0] / gain + own_offset[b, m, 0]
-            desired[b, m, 1] = desired[b, m, 1] / gain + own_offset[b, m, 1]
+            nbr_theta[b, k, m] = theta[m]
+            desired[b, m, 0] += w * (x[m] - nbr_offset[b, k, m, 0])
+            desired[b, m, 1] += w * (y[m] - nbr_offset[b, k, m, 1])
+    for m in range(steps + 1):
+        desired[b, m, 0] = desired[b, m, 0] / gain + own_offset[b, m, 0]
+        desired[b, m, 1] = desired[b, m, 1] / gain + own_offset[b, m, 1]
+
+
+@njit(cache=True)
+def _same_bits(a, b):
+    """a and b (same shape, C-contiguous) hold the same bits: equal, no NaN, zeros of the same
+    sign (-0.0 == 0.0, yet they are different inputs)."""
+    flat_a, flat_b = a.ravel(), b.ravel()
+    for i in range(flat_a.size):
+        u, v = flat_a[i], flat_b[i]
+        if u != v or (u == 0.0 and math.copysign(1.0, u) != math.copysign(1.0, v)):
+            return False
+    return True
 
 
 class KernelProblem(NamedTuple):
@@ -373,18 +437,55 @@ class KernelSwarm(NamedTuple):
     global_ok: np.ndarray
 
 
+class KernelWork(NamedTuple):
+    """What the compiled generation keeps between the calls of one swarm's step (allocated
+    once per step, not per generation).
+
+    desired (B, N + 1, 2), nbr_theta (B, K, N + 1): the neighbourhood of nbr_plans (B, K, N, 2),
+    the neighbours' plans of the last call; cost (B, P); ok (B, P) bool; scratch (5, N + 1);
+    fresh (B,) bool: the bests' costs are those against that neighbourhood (the last call
+    re-costed them), so re-costing them against the same plans would give the same bits.
+    """
+
+    desired: np.ndarray
+    nbr_theta: np.ndarray
+    nbr_plans: np.ndarray
+    cost: np.ndarray
+    ok: np.ndarray
+    scratch: np.ndarray
+    fresh: np.ndarray
+
+
+def kernel_work(batch: int, particles: int, width: int, steps: int) -> tuple:
+    """Zeroed work arrays for generation_batch: a KernelWork as a plain tuple."""
+    return tuple(
+        KernelWork(
+            np.zeros((batch, steps + 1, 2)),
+            np.zeros((batch, width, steps + 1)),
+            np.zeros((batch, width, steps, 2)),
+            np.zeros((batch, particles)),
+            np.zeros((batch, particles), dtype=np.bool_),
+            np.zeros((5, steps + 1)),
+            np.zeros(batch, dtype=np.bool_),
+        )
+    )
+
+
 @njit(cache=True, nogil=True)
-def generation_batch(problem, search, swarm, nbr_plans, random_pair, inertia, reevaluate):
+def generation_batch(problem, search, swarm, nbr_plans, random_pair, inertia, reevaluate, work):
     """One CCPSO generation of a batch in one call (agents.mpc.ccpso.run_generation): the
     numbers of neighbourhood_batch, repair_batch, cost_batch (of the particles and of the
     bests) and pso_move called one by one, without a return to the interpreter between them
     (a repaired plan's rollout is redone only from the first omega the repair changed).
 
-    problem, search, swarm: plain tuples in the field order of KernelProblem, KernelSearch and
-    KernelSwarm (a named tuple costs the dispatcher twice as much to type, every call); the
-    swarm's arrays are updated in place. nbr_plans (B, K, N, 2); random_pair (B, 2, P, N, 2);
-    reevaluate: re-cost the personal and global bests against this generation's neighbours (a
-    best's rollout is kept with it, so that is the cost sum alone).
+    problem, search, swarm, work: plain tuples in the field order of KernelProblem,
+    KernelSearch, KernelSwarm and KernelWork (a named tuple costs the dispatcher twice as much
+    to type, every call); the swarm's and work's arrays are updated in place, and work belongs
+    to this swarm and step. nbr_plans (B, K, N, 2); random_pair (B, 2, P, N, 2); reevaluate:
+    re-cost the personal and global bests against this generation's neighbours (a best's
+    rollout is kept with it, so that is the cost sum alone). A row whose neighbours' plans are
+    the last call's, bit for bit, after a call that re-costed its bests, keeps its
+    neighbourhood and its bests' costs: recomputing them would give the same bits.
     """
     (
         states,
@@ -415,47 +516,66 @@ def generation_batch(problem, search, swarm, nbr_plans, random_pair, inertia, re
         global_cost,
         _global_ok,
     ) = swarm
+    desired, nbr_theta, last_nbr, cost, ok, scratch, fresh = work
     batch, particles, steps = position.shape[0], position.shape[1], position.shape[2]
-    desired = np.empty((batch, steps + 1, 2))
-    nbr_theta = np.empty((batch, nbr_plans.shape[1], steps + 1))
-    neighbourhood_batch(
-        nbr_state,
-        nbr_plans,
-        nbr_weight,
-        nbr_offset,
-        ref_xy,
-        mu,
-        own_offset,
-        dt,
-        desired,
-        nbr_theta,
-    )
+    near = (nbr_state, nbr_weight, nbr_offset, ref_xy, mu, own_offset, dt)
     terms = (desired, nbr_theta, nbr_weight, ref_theta, mu, gain, q, r, dt)
-    ok = np.zeros((batch, particles), dtype=np.bool_)
-    cost = np.empty((batch, particles))
+    cos_sat = math.cos(omega_max * dt)
+    sin_sat = math.sin(omega_max * dt)
     for b in range(batch):
+        same = reevaluate and fresh[b] and _same_bits(nbr_plans[b], last_nbr[b])
+        if not same:
+            _neighbourhood_row(b, nbr_plans, near, desired, nbr_theta, scratch)
+            last_nbr[b] = nbr_plans[b]
         target = desired[b, steps]
+        cos0 = math.cos(states[b, 2])
+        sin0 = math.sin(states[b, 2])
         for p in range(particles):
             plan = position[b, p]
-            work = rollout[b, p]
-            x, y, theta, cos_theta, sin_theta = work[0], work[1], work[2], work[3], work[4]
-            rollout_plan(states[b], plan, dt, x, y, theta, cos_theta, sin_theta)
+            work_p = rollout[b, p]
+            x, y, theta, cos_theta, sin_theta = (
+                work_p[0],
+                work_p[1],
+                work_p[2],
+                work_p[3],
+                work_p[4],
+            )
+            _rollout_from(states[b], cos0, sin0, plan, dt, x, y, theta, cos_theta, sin_theta)
+            ok[b, p] = False
             if repair:
-                good, touched = _repair_one(
-                    plan, target, dt, omega_max, at_target_m, x, y, cos_theta, sin_theta
+                good, touched = _repair_turned(
+                    plan,
+                    target,
+                    dt,
+                    omega_max,
+                    at_target_m,
+                    x,
+                    y,
+                    cos_theta,
+                    sin_theta,
+                    cos_sat,
+                    sin_sat,
                 )
                 ok[b, p] = good
                 if touched > 0:
                     _rollout_tail(plan, dt, x, y, theta, cos_theta, sin_theta, steps - touched)
             cost[b, p] = _cost_one(plan, x, y, theta, cos_theta, sin_theta, b, *terms)
-        if reevaluate:
+        if reevaluate and not same:
             for p in range(particles):
-                work = best_rollout[b, p]
+                work_p = best_rollout[b, p]
                 best_cost[b, p] = _cost_one(
-                    best_position[b, p], work[0], work[1], work[2], work[3], work[4], b, *terms
+                    best_position[b, p],
+                    work_p[0],
+                    work_p[1],
+                    work_p[2],
+                    work_p[3],
+                    work_p[4],
+                    b,
+                    *terms,
                 )
-            work = global_rollout[b]
+            work_p = global_rollout[b]
             global_cost[b] = _cost_one(
-                global_best[b], work[0], work[1], work[2], work[3], work[4], b, *terms
+                global_best[b], work_p[0], work_p[1], work_p[2], work_p[3], work_p[4], b, *terms
             )
+        fresh[b] = reevaluate
     pso_move(swarm, cost, ok, random_pair, inertia, search)
