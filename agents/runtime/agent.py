@@ -18,16 +18,25 @@ import dataclasses
 import logging
 import os
 import time
+from collections.abc import Callable
 
 import numpy as np
 import zenoh
 
 from agents.mpc.problem import step_problem
-from agents.mpc.solver import StepSolver, StepTiming, robot_rng, solve_step, start_step
+from agents.mpc.solver import (
+    Exchange,
+    StepSolver,
+    StepTiming,
+    robot_rng,
+    solve_step,
+    start_step,
+)
 from agents.runtime.clock import GenerationClock
 from agents.runtime.faults import FaultyPublisher
 from agents.runtime.mailbox import Mailbox, ResyncError
 from agents.runtime.options import AgentOptions, agent_options
+from agents.runtime.trace import RoundTrace, round_trace
 from world.model.plant import aged_plan
 from world.model.scenario import Scenario
 from world.model.steps import StepReport, StepResult, report_from_result
@@ -150,7 +159,12 @@ def _run(
         stop=stop,
         options=options,
     )
-    subscribers, best_pub, report_pub = _declare(session, keys, robot, scenario, inbox, options)
+    trace = round_trace(robot)
+    if trace is not None:
+        mailbox.traced(trace)
+    subscribers, best_pub, report_pub = _declare(
+        session, keys, robot, scenario, inbox, options, timed_bests=trace is not None
+    )
     alive = session.liveliness().declare_token(keys.alive_robot(robot))
     # A restarted robot's neighbours may be dead: it waits for them only briefly.
     neighbors = scenario.neighbors[robot]
@@ -165,6 +179,8 @@ def _run(
     try:
         _steps(scenario, robot, mailbox, best_pub, report_pub)
     finally:
+        if trace is not None:
+            trace.save()
         best_pub.close()
         if drops.bad:  # stale ones are expected: in realtime every step ends with some
             log.warning("%s", drops.summary())
@@ -204,17 +220,21 @@ def _declare(
     scenario: Scenario,
     inbox: Inbox,
     options: AgentOptions,
+    *,
+    timed_bests: bool = False,
 ) -> tuple[list, FaultyPublisher, zenoh.Publisher]:
     """Subscribe to its own and its neighbours' states and the neighbours' bests (nothing
-    else); declare its best and report publishers."""
+    else; timed_bests: with the time each came, for a RoundTrace); declare its best and report
+    publishers."""
     neighbors = scenario.neighbors[robot]
+    on_best = inbox.on_timed_sample if timed_bests else inbox.on_sample
     subscribers = [
         session.declare_subscriber(
             keys.state(j),
             (inbox.on_timed_sample if j == robot else inbox.on_sample)(("state", j)),
         )
         for j in (robot, *neighbors)
-    ] + [session.declare_subscriber(keys.best(i), inbox.on_sample(("best", i))) for i in neighbors]
+    ] + [session.declare_subscriber(keys.best(i), on_best(("best", i))) for i in neighbors]
     block = zenoh.CongestionControl.BLOCK
     # Realtime rounds take bests up to max_lag generations old, so a best may wait for Zenoh's
     # 1 ms batching rather than wake the Zenoh thread for every put; lockstep rounds wait for
@@ -289,7 +309,10 @@ def _search(
         best_pub.put(encode_best(k, number, robot, plan))
 
     timing = StepTiming()
-    exchange = mailbox.exchange(publish)
+    if mailbox.trace is not None:
+        publish, exchange = _traced_round(mailbox.trace, k, robot, best_pub, mailbox)
+    else:
+        exchange = mailbox.exchange(publish)
     stop_early = None
     if clock is not None:
         clock.begin(mailbox.deadline, tick=mailbox.deadline + mailbox.options.margin_s)
@@ -297,6 +320,31 @@ def _search(
     search = start_step(scenario, problem, previous, rngs, exchange, timing=timing)
     search.run(stop_early)  # one search, which may go on after the report
     return search, timing
+
+
+def _traced_round(
+    trace: RoundTrace, k: int, robot: int, best_pub: FaultyPublisher, mailbox: Mailbox
+) -> tuple[Callable[[int, np.ndarray], None], Exchange]:
+    """The publish and the exchange of step k, timed into `trace` (the same calls)."""
+    clock = time.perf_counter
+    times = [0.0, 0.0, 0.0]
+
+    def publish(number: int, plan: np.ndarray) -> None:
+        times[0] = clock()
+        trace.begin()
+        payload = encode_best(k, number, robot, plan)
+        times[1] = clock()
+        best_pub.put(payload)
+        times[2] = clock()
+
+    exchange = mailbox.exchange(publish)
+
+    def traced_exchange(number: int, plans: np.ndarray) -> np.ndarray:
+        out = exchange(number, plans)
+        trace.round(k, number, *times)
+        return out
+
+    return publish, traced_exchange
 
 
 def _report_step(

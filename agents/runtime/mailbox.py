@@ -16,6 +16,7 @@ import numpy as np
 
 from agents.mpc.solver import Exchange
 from agents.runtime.options import AgentOptions
+from agents.runtime.trace import RoundTrace
 from world.model.plant import aged_plan
 from world.model.scenario import Scenario
 from world.runtime.codec import DropCounter, WireError
@@ -76,6 +77,37 @@ class Mailbox:
         self.refining = False  # after the step's first report: rounds do not wait
         self.deadline: float | None = None
         self.world_gone_at: float | None = None
+        self.trace: RoundTrace | None = None
+        self.taken: tuple[int, int] = (-1, -1)  # (k, number) of the last best taken
+
+    def traced(self, trace: RoundTrace) -> None:
+        """Time the waits and the handling of events into `trace` (scripts.bench_floor)."""
+        self.trace = trace
+        get, handle = self.inbox.get, self.handle
+        clock = time.perf_counter
+
+        def timed_get(stop: StopFlag, deadline: float | None = None) -> Event | None:
+            start = clock()
+            try:
+                return get(stop, deadline)
+            finally:
+                trace.waited_s += clock() - start
+
+        def timed_handle(event: Event) -> bool:
+            start = clock()
+            taken = handle(event)
+            spent = clock() - start
+            if event[0] == "presence" or event[1][0] != "best":
+                trace.other_s += spent
+                return taken
+            trace.best_s += spent
+            if event[0] == "timed" and self.taken[0] >= 0:
+                trace.receipts.append((*self.taken, event[1][1], event[2][1]))
+            self.taken = (-1, -1)
+            return taken
+
+        self.inbox = _TimedInbox(self.inbox, timed_get)  # type: ignore[assignment]
+        self.handle = timed_handle  # type: ignore[method-assign]
 
     @property
     def open_window(self) -> bool:
@@ -248,7 +280,7 @@ class Mailbox:
         queued: dict[int, list[Event]] = {}
         while (event := self.inbox.poll()) is not None:
             kind, tag, _ = event
-            if kind == "data" and tag[0] == "best":
+            if kind != "presence" and tag[0] == "best":
                 queued.setdefault(tag[1], []).append(event)
             else:
                 self.handle(event)
@@ -309,6 +341,7 @@ class Mailbox:
                 if (best.number, sender) in self.bests:
                     raise WireError(f"a second best of number {best.number}")
                 self._note_newest(sender, best.number, best.plan)
+                self.taken = (best.k, best.number)
                 if best.number >= self.number:
                     self.bests[(best.number, sender)] = best.plan
                 return True
@@ -316,3 +349,11 @@ class Mailbox:
             key = self.keys.state(sender) if what == "state" else self.keys.best(sender)
             self.drops.drop(key, exc)
         return False
+
+
+class _TimedInbox:
+    """An Inbox whose blocking `get` is timed (polls are not waits)."""
+
+    def __init__(self, inbox: Inbox, get: Callable[..., Event | None]) -> None:
+        self.poll = inbox.poll
+        self.get = get
