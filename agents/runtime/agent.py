@@ -55,7 +55,7 @@ from world.runtime.session import (
     freeze_heap,
     open_session,
 )
-from world.runtime.wire import encode_best, encode_report
+from world.runtime.wire import encode_report
 
 log = logging.getLogger("agent")
 
@@ -304,9 +304,10 @@ def _search(
     """Step k's search, run in rounds with the neighbours until done or (real time) the stop."""
     states = mailbox.wait_states((robot, *scenario.neighbors[robot]))
     problem = step_problem(scenario, k, states, (robot,))
+    encode = mailbox.wire.encode  # encode_best's bytes, the step's fixed ones built once
 
     def publish(number: int, plan: np.ndarray) -> None:
-        best_pub.put(encode_best(k, number, robot, plan))
+        best_pub.put(encode(k, number, robot, plan))
 
     timing = StepTiming()
     if mailbox.trace is not None:
@@ -328,11 +329,12 @@ def _traced_round(
     """The publish and the exchange of step k, timed into `trace` (the same calls)."""
     clock = time.perf_counter
     times = [0.0, 0.0, 0.0]
+    encode = mailbox.wire.encode
 
     def publish(number: int, plan: np.ndarray) -> None:
         times[0] = clock()
         trace.begin()
-        payload = encode_best(k, number, robot, plan)
+        payload = encode(k, number, robot, plan)
         times[1] = clock()
         best_pub.put(payload)
         times[2] = clock()

@@ -22,9 +22,15 @@ from world.model.scenario import Scenario
 from world.runtime.codec import DropCounter, WireError
 from world.runtime.keys import KeySpace
 from world.runtime.session import Event, Inbox, Presence, RunFailedError, StopFlag
-from world.runtime.wire import Limits, StateMessage, decode_best, decode_state
+from world.runtime.wire import BestWire, Limits, StateMessage, decode_state
 
 log = logging.getLogger("agent")
+
+# The longest any wait without a deadline of its own goes with nothing it waits for: then the
+# run has hung (a neighbour pushed out of step by a forged best, a silent world that holds its
+# token), and the agent fails naming what it waited for. Far above an honest wait: a lockstep
+# step of 50 robots on two cores, or the start of a 50-agent run.
+STALL_ALARM_S = 120.0
 
 
 class ResyncError(Exception):
@@ -61,6 +67,8 @@ class Mailbox:
         self.nbr_index, self.nbr_weight = scenario.neighbor_table()
         self.dt_s = scenario.run.dt_s
         self.any_number = range(0, self.limits.generations + 1)
+        self.wire = BestWire(self.limits)
+        self.stall_alarm_s = STALL_ALARM_S
         self.step = 0
         self.number = 0
         self.in_step = False  # between the step's states and its report
@@ -114,8 +122,17 @@ class Mailbox:
         """Any exchange number of the step is accepted (rounds that may time out)."""
         return self.options.round_budget_s is not None or self.options.mode == "realtime"
 
-    def wait_for(self, done: Callable[[], bool], until: float | None = None) -> bool:
-        """Handle events until done() (True) or `until` passes (False)."""
+    def wait_for(
+        self,
+        done: Callable[[], bool],
+        until: float | None = None,
+        waiting_for: Callable[[], str] | None = None,
+    ) -> bool:
+        """Handle events until done() (True) or `until` passes (False). Without `until`, at
+        most stall_alarm_s: then RunFailedError naming waiting_for()."""
+        alarm = None
+        if until is None:
+            alarm = time.perf_counter() + self.stall_alarm_s
         while not done():
             if self.in_step and self.newest_own_step > self.step:
                 raise ResyncError
@@ -123,21 +140,30 @@ class Mailbox:
                 gone_s = time.perf_counter() - self.world_gone_at
                 if gone_s > self.options.world_grace_s:
                     raise RunFailedError(f"the world left the run during step {self.step}")
-            wake = until
+            wake = until if alarm is None else alarm
             if self.world_gone_at is not None:
-                grace_end = self.world_gone_at + self.options.world_grace_s + 0.01
-                wake = grace_end if wake is None else min(wake, grace_end)
+                wake = min(wake, self.world_gone_at + self.options.world_grace_s + 0.01)
             event = self.inbox.get(self.stop, wake)
             if event is not None:
                 self.handle(event)
-            elif until is not None and time.perf_counter() >= until:
+                continue
+            now = time.perf_counter()
+            if until is not None and now >= until:
                 return done()
+            if alarm is not None and now >= alarm and not done():
+                what = waiting_for() if waiting_for is not None else "an event"
+                raise RunFailedError(
+                    f"step {self.step}: waited {self.stall_alarm_s:g} s for {what}, in vain"
+                )
         return True
 
     def begin_step(self) -> StateMessage:
         """Wait for this robot's state of the current step or a later one (the newest wins:
         a robot that fell behind joins the world's present step)."""
-        self.wait_for(lambda: any(self.robot in got for got in self.state_msgs.values()))
+        self.wait_for(
+            lambda: any(self.robot in got for got in self.state_msgs.values()),
+            waiting_for=lambda: f"this robot's state from the world (step {self.step} or later)",
+        )
         k = max(k for k, got in self.state_msgs.items() if self.robot in got)
         for old in [s for s in self.state_msgs if s < k]:
             del self.state_msgs[old]
@@ -169,7 +195,7 @@ class Mailbox:
             elif j in self.known_states:
                 states[j] = self.known_states[j]
             else:  # never heard of: wait, it comes with every step
-                self.wait_for(lambda j=j: j in got)
+                self.wait_for(lambda j=j: j in got, waiting_for=lambda j=j: f"robot {j}'s state")
                 states[j] = got[j].state
         return states
 
@@ -203,7 +229,9 @@ class Mailbox:
                 until = time.perf_counter()
             if max_lag is None:
                 self.wait_for(
-                    lambda: all((number, i) in self.bests for i in self.participants()), until
+                    lambda: all((number, i) in self.bests for i in self.participants()),
+                    until,
+                    lambda: self._missing(number),
                 )
                 plan_of, wanted = self._plan_of, number
             else:
@@ -221,6 +249,13 @@ class Mailbox:
             return out
 
         return exchange
+
+    def _missing(self, number: int) -> str:
+        """The bests of `number` a round still waits for, and each one's newest: for the alarm."""
+        missing = [i for i in self.participants() if (number, i) not in self.bests]
+        return ", ".join(
+            f"robot {i}'s best {number} (its newest: {self.step_newest_number(i)})" for i in missing
+        )
 
     def step_newest_number(self, i: int) -> int:
         """The number of neighbour i's newest best of this step; -1 before its first."""
@@ -326,20 +361,29 @@ class Mailbox:
                     self.newest_own_step = max(self.newest_own_step, msg.k)
             else:
                 window = self.open_window
-                numbers = self.any_number if window else range(self.number, self.number + 2)
-                best = decode_best(
+                # Exact rounds decode any number of the step too: a neighbour pushed ahead (a
+                # forged best let it skip a wait) must not see its bests dropped for good, and a
+                # second best of a number must be seen even after its round.
+                best = self.wire.decode(
                     value,
                     robot=sender,
-                    limits=self.limits,
                     step=self.step,
-                    numbers=numbers,
+                    numbers=self.any_number,
                     ahead=1 if window else 0,
                 )
                 if best.k > self.step:
                     self.next_bests.append((best.number, sender, best.plan))
                     return False
+                if not window and best.number <= self.step_newest_number(sender):
+                    raise RunFailedError(  # one sender's bests of a step come once, in order
+                        f"a second best of number {best.number} of step {best.k} from robot "
+                        f"{sender} (or one out of order): is another process publishing on "
+                        f"{self.keys.best(sender)}?"
+                    )
                 if (best.number, sender) in self.bests:
                     raise WireError(f"a second best of number {best.number}")
+                if not window and best.number < self.number:  # a round that did not wait
+                    raise WireError(f"stale: exchange number {best.number}, expected {self.number}")
                 self._note_newest(sender, best.number, best.plan)
                 self.taken = (best.k, best.number)
                 if best.number >= self.number:

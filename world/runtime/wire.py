@@ -313,6 +313,117 @@ def _canonical_best(
     return BestMessage(k, number, robot, plan)
 
 
+class BestWire:
+    """encode_best and decode_best for one run's bests, with the bytes that only the step and
+    the sender fix built once per step, not in every round.
+
+    encode(k, l, robot, plan) gives encode_best's bytes. decode first matches a payload
+    against those bytes (what encode_best writes for that sender and an accepted step), reads
+    the number and the plan from their places and checks them as `_canonical_best` does;
+    anything else goes to decode_best, so what is accepted, and every refusal's reason, stay
+    decode_best's.
+    """
+
+    def __init__(self, limits: Limits) -> None:
+        self.limits = limits
+        packer = msgpack.Packer(use_bin_type=True)
+        self._pack = packer.pack
+        layout = limits.plan_layout[0]
+        self._data_header = packer.pack(bytes(layout.size))[: -layout.size]
+        # The speeds and the turn rates of a plan's bytes, each read without the other.
+        n = limits.horizon_steps
+        self._speeds, self._turns = struct.Struct("<" + "d8x" * n), struct.Struct("<" + "8xd" * n)
+        self._heads: dict[int, bytes] = {}  # step -> the bytes before the number
+        self._tails: dict[int, bytes] = {}  # sender -> the bytes between number and data
+
+    def _head(self, k: int) -> bytes:
+        head = self._heads.get(k)
+        if head is None:
+            if len(self._heads) > 4:  # the current step and the next are the ones asked for
+                self._heads.clear()
+            pack = self._pack
+            head = self._heads[k] = b"".join(
+                (b"\x86", pack("v"), pack(SCHEMA_VERSION), pack("kind"), pack("best")),
+            ) + b"".join((pack("k"), pack(k), pack("l")))
+        return head
+
+    def _tail(self, robot: int) -> bytes:
+        tail = self._tails.get(robot)
+        if tail is None:
+            pack, n = self._pack, self.limits.horizon_steps
+            tail = self._tails[robot] = b"".join(
+                (pack("sender"), pack(robot), pack("plan"), b"\x83", pack("dtype"), pack("<f8"))
+            ) + b"".join((pack("shape"), pack([n, 2]), pack("data"), self._data_header))
+        return tail
+
+    def encode(self, k: int, number: int, robot: int, plan: np.ndarray) -> bytes:
+        """encode_best(k, number, robot, plan), byte for byte."""
+        if not (plan.dtype == DTYPES["<f8"] and plan.flags.c_contiguous):
+            return encode_best(k, number, robot, plan)
+        return b"".join((self._head(k), self._pack(number), self._tail(robot), plan.tobytes()))
+
+    def decode(
+        self, payload: Payload, *, robot: int, step: int, numbers: range, ahead: int = 0
+    ) -> BestMessage:
+        """decode_best(payload, ...) with this run's limits; the same result or WireError."""
+        limits = self.limits
+        best = None
+        if len(payload) <= limits.max_bytes("best"):
+            data = payload if isinstance(payload, bytes) else payload_bytes(payload)
+            best = self._matched(data, robot, step, numbers, ahead)
+            if best is None:
+                payload = data
+        if best is not None:
+            return best
+        return decode_best(
+            payload, robot=robot, limits=limits, step=step, numbers=numbers, ahead=ahead
+        )
+
+    def _matched(
+        self, data: bytes, robot: int, step: int, numbers: range, ahead: int
+    ) -> BestMessage | None:
+        """The best if `data` is encode_best's bytes for `robot` and a step in step..step +
+        ahead, and its number and plan pass decode_best's checks; None for anything else."""
+        limits = self.limits
+        k = step
+        head = self._head(k)
+        while not data.startswith(head):
+            k += 1
+            if k > min(step + ahead, limits.steps - 1):
+                return None
+            head = self._head(k)
+        at = len(head)
+        if at >= len(data):
+            return None
+        number = data[at]
+        if number < 0x80:  # a positive fixint: msgpack's form for 0..127
+            at += 1
+        elif number == 0xCC and at + 1 < len(data) and data[at + 1] >= 0x80:  # 128..255
+            number = data[at + 1]
+            at += 2
+        else:
+            return None
+        if not (number <= limits.generations and number in numbers):
+            return None
+        tail = self._tail(robot)
+        layout, speed_box, turn_box = limits.plan_layout
+        if not (data.startswith(tail, at) and len(data) == at + len(tail) + layout.size):
+            return None
+        at += len(tail)
+        speeds, turns = self._speeds.unpack_from(data, at), self._turns.unpack_from(data, at)
+        if not math.isfinite(sum(speeds) + sum(turns)):  # no NaN or inf: min and max are exact
+            return None
+        if not (
+            speed_box[0] <= min(speeds)
+            and max(speeds) <= speed_box[1]
+            and turn_box[0] <= min(turns)
+            and max(turns) <= turn_box[1]
+        ):
+            return None
+        plan = np.frombuffer(bytearray(data[at:]), dtype=DTYPES["<f8"])
+        return BestMessage(k, number, robot, plan.reshape(limits.horizon_steps, 2))
+
+
 # A report's fields besides the table's: the protocol's and the agent's running counters.
 _REPORT_HEAD = ("k", "sender", "input", "plan")
 _REPORT_COUNTERS = ("dropped_messages", "injected_drops", "injected_delays")
