@@ -17,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import os
+import sys
 import time
 from collections.abc import Callable
 
@@ -411,7 +412,18 @@ def warm_up(scenario: Scenario, robot: int) -> None:
         return np.zeros((1, width, horizon, 2))
 
     rng = [np.random.default_rng(0)]
-    solve_step(short, problem, np.zeros((1, horizon, 2)), rng, no_neighbours)
+    # Loading the kernels makes numba probe for a BLAS by importing scipy.linalg (0.18 CPU-s
+    # and 12 MiB of every agent, an OpenBLAS thread); the kernels call none, so the probe is
+    # told there is none (docs/decisions.md, "Agents start without SciPy's linear algebra").
+    probe = "scipy.linalg.cython_blas"
+    blocked = probe not in sys.modules
+    if blocked:
+        sys.modules[probe] = None  # type: ignore[assignment]
+    try:
+        solve_step(short, problem, np.zeros((1, horizon, 2)), rng, no_neighbours)
+    finally:
+        if blocked:
+            del sys.modules[probe]
 
 
 def _report(
