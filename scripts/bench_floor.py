@@ -5,7 +5,8 @@
     python -m scripts.bench_floor --robots 10 --duration 10
 
 The floor: one process per robot, each opening its Zenoh session as an agent does (peer mode
-on loopback, one Zenoh thread, nice +5 and SCHED_BATCH), on the run's keys, with the ring of the
+on loopback, one Zenoh thread, nice +5; SCHED_BATCH with --batch, as in real time), on the run's
+keys, with the ring of the
 default N-robot scenario; each publishes a best of the real size (express, as in lockstep),
 waits in the agent's Inbox for its neighbours' of the same number, and goes on: no
 optimisation, no encoding, no decoding. Then the real lockstep run (`scripts.launch`, the same
@@ -30,7 +31,7 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from agents.runtime.agent import lower_priority
+from agents.runtime.agent import batch_scheduling, lower_priority
 from agents.runtime.trace import RECEIPT_FIELDS, ROUND_FIELDS, TRACE_ENV
 from scripts.network import free_port
 from world.model.scenario_file import default_scenario, with_overrides
@@ -49,7 +50,9 @@ R = {name: i for i, name in enumerate(ROUND_FIELDS)}
 C = {name: i for i, name in enumerate(RECEIPT_FIELDS)}
 
 
-def floor_member(run_id: str, robot: int, robots: int, endpoint: str, rounds: int) -> dict:
+def floor_member(
+    run_id: str, robot: int, robots: int, endpoint: str, rounds: int, *, batch: bool = False
+) -> dict:
     """One floor process: `rounds` exchanges with its ring neighbours; its round times."""
     lower_priority()
     scenario = default_scenario(robots)
@@ -60,6 +63,8 @@ def floor_member(run_id: str, robot: int, robots: int, endpoint: str, rounds: in
     inbox, presence = Inbox(), Presence(keys)
     deadline = time.perf_counter() + 60.0
     session = open_session(session_config(listen=listen, connect=connect), one_zenoh_thread=True)
+    if batch:
+        batch_scheduling()
     try:
         watch = session.liveliness().declare_subscriber(
             keys.presence(), inbox.on_presence, history=True
@@ -110,7 +115,7 @@ def floor_member(run_id: str, robot: int, robots: int, endpoint: str, rounds: in
     return {"wall_s": wall_s, "round_ms_median": float(np.median(times) * 1e3)}
 
 
-def floor(robots: int, rounds: int) -> dict[str, float]:
+def floor(robots: int, rounds: int, *, batch: bool = False) -> dict[str, float]:
     """The floor of `robots` processes: the wall time per round, mean over the members."""
     run_id, endpoint = new_run_id(), f"tcp/127.0.0.1:{free_port()}"
     members = [
@@ -119,6 +124,7 @@ def floor(robots: int, rounds: int) -> dict[str, float]:
                 *(sys.executable, "-m", "scripts.bench_floor", "--member", str(j)),
                 *("--robots", str(robots), "--rounds", str(rounds)),
                 *("--run-id", run_id, "--endpoint", endpoint),
+                *(("--batch",) if batch else ()),
             ],
             env=child_environment(),
             stdout=subprocess.PIPE,
@@ -207,6 +213,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--duration", type=float, default=20.0, help="traced run, simulated s (default 20)"
     )
     parser.add_argument("--floor-only", action="store_true", help="no traced run")
+    parser.add_argument(
+        "--batch", action="store_true", help="floor processes SCHED_BATCH, as in real time"
+    )
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     # A floor process (started by this benchmark, not by hand).
     parser.add_argument("--member", type=int, help=argparse.SUPPRESS)
@@ -218,12 +227,15 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.member is not None:
-        out = floor_member(args.run_id, args.member, args.robots, args.endpoint, args.rounds)
+        out = floor_member(
+            args.run_id, args.member, args.robots, args.endpoint, args.rounds, batch=args.batch
+        )
         print(json.dumps(out))
         return 0
     with_overrides(default_scenario(args.robots), duration_s=args.duration)  # checks the values
     results: dict[str, float] = {"robots": args.robots, "floor_rounds": args.rounds}
-    results.update({f"floor_{k}": v for k, v in floor(args.robots, args.rounds).items()})
+    measured = floor(args.robots, args.rounds, batch=args.batch)
+    results.update({f"floor_{k}": v for k, v in measured.items()})
     if not args.floor_only:
         with tempfile.TemporaryDirectory() as tmp:
             results.update(traced_run(args.robots, args.duration, Path(tmp)))

@@ -62,8 +62,7 @@ log = logging.getLogger("agent")
 
 REJOIN_WAIT_S = 1.0
 # Agents run below the world and the router (nice 0), which keep the clock and carry the
-# messages, and as SCHED_BATCH where Linux has it, so a woken agent does not preempt the one
-# computing (docs/decisions.md, "Agents at nice +5").
+# messages (docs/decisions.md, "Agents at nice +5"); in real time also as SCHED_BATCH.
 AGENT_NICENESS = 5
 
 
@@ -125,14 +124,25 @@ def run_agent(
 
 
 def lower_priority() -> None:
-    """This process below the world and the router: AGENT_NICENESS, and SCHED_BATCH where
-    the system has it (neither needs a privilege)."""
+    """This process below the world and the router: AGENT_NICENESS (no privilege needed)."""
     try:
         os.nice(AGENT_NICENESS)
-        if hasattr(os, "SCHED_BATCH"):
-            os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
     except OSError as exc:
         log.warning("cannot lower this agent's priority: %s", exc)
+
+
+def batch_scheduling() -> None:
+    """Every thread of this process SCHED_BATCH where Linux has it (no privilege needed), for a
+    real-time run: a woken agent does not preempt the one computing. Not in lockstep, whose
+    rounds are latency: there it made the exchange's floor 4-7x slower (docs/decisions.md,
+    "Lockstep agents are not SCHED_BATCH")."""
+    if not hasattr(os, "SCHED_BATCH"):
+        return
+    try:
+        for task in os.listdir("/proc/self/task"):  # Zenoh's threads are running already
+            os.sched_setscheduler(int(task), os.SCHED_BATCH, os.sched_param(0))
+    except OSError as exc:
+        log.warning("cannot make this agent SCHED_BATCH: %s", exc)
 
 
 def _run(
@@ -150,6 +160,8 @@ def _run(
     )
     scenario, options = _join(session, keys, robot, inbox, presence, drops, stop, deadline)
     options = dataclasses.replace(options, world_grace_s=world_grace_s)
+    if options.mode == "realtime":
+        batch_scheduling()  # threads started from now on inherit it
     mailbox = Mailbox(
         robot=robot,
         scenario=scenario,
