@@ -18,7 +18,7 @@ from agents.mpc.solver import robot_rng, solve_step
 from world.model.scenario import Scenario
 from world.model.scenario_file import default_scenario, with_overrides
 from world.runtime.host_cpu import describe_shares, interval_shares_percent, read_cpu_times
-from world.runtime.wire import Limits, decode_best, encode_best
+from world.runtime.wire import BestWire, Limits, decode_best, encode_best
 
 
 def generation_us_single_robot(scenario: Scenario, steps: int = 20) -> float:
@@ -64,7 +64,21 @@ def best_message_us(scenario: Scenario, repeats: int = 20000) -> dict[str, float
     for _ in range(repeats):
         decode_best(payload, robot=1, limits=limits, step=3, numbers=numbers, ahead=1)
     decode_s = time.perf_counter() - start
-    return {"encode_us": encode_s / repeats * 1e6, "decode_us": decode_s / repeats * 1e6}
+    wire = BestWire(limits)  # what an agent uses: the step's fixed bytes built once
+    start = time.perf_counter()
+    for _ in range(repeats):
+        wire.encode(3, 7, 1, plan)
+    wire_encode_s = time.perf_counter() - start
+    start = time.perf_counter()
+    for _ in range(repeats):
+        wire.decode(payload, robot=1, step=3, numbers=numbers, ahead=1)
+    wire_decode_s = time.perf_counter() - start
+    return {
+        "encode_us": encode_s / repeats * 1e6,
+        "decode_us": decode_s / repeats * 1e6,
+        "wire_encode_us": wire_encode_s / repeats * 1e6,
+        "wire_decode_us": wire_decode_s / repeats * 1e6,
+    }
 
 
 def inprocess_run(scenario: Scenario) -> dict[str, float]:
@@ -120,7 +134,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"one robot, 50 particles, N = 10, repair on: {us:.0f} us / generation")
         print(
             f"best message: {results['best_message_encode_us']:.1f} us to encode, "
-            f"{results['best_message_decode_us']:.1f} us to decode and check"
+            f"{results['best_message_decode_us']:.1f} us to decode and check "
+            f"(an agent's BestWire: {results['best_message_wire_encode_us']:.1f} and "
+            f"{results['best_message_wire_decode_us']:.1f} us)"
         )
         print(
             f"in-process, {results['inprocess_simulated_s']:.0f} s scenario, 5 robots: "
