@@ -35,7 +35,7 @@ from agents.mpc.solver import (
 )
 from agents.runtime.clock import GenerationClock
 from agents.runtime.faults import FaultyPublisher
-from agents.runtime.mailbox import Mailbox, ResyncError
+from agents.runtime.mailbox import STALL_ALARM_S, Mailbox, ResyncError
 from agents.runtime.options import AgentOptions, agent_options
 from agents.runtime.trace import RoundTrace, round_trace
 from world.model.plant import aged_plan
@@ -172,6 +172,8 @@ def _run(
         stop=stop,
         options=options,
     )
+    # Step 0's states come once every agent is ready: as long as the start-up may take.
+    mailbox.stall_alarm_s = max(STALL_ALARM_S, startup_timeout_s)
     trace = round_trace(robot)
     if trace is not None:
         mailbox.traced(trace)
