@@ -134,8 +134,8 @@ def lower_priority() -> None:
 def batch_scheduling() -> None:
     """Every thread of this process SCHED_BATCH where Linux has it (no privilege needed), for a
     real-time run: a woken agent does not preempt the one computing. Not in lockstep, whose
-    rounds are latency: there it made the exchange's floor 4-7x slower (docs/decisions.md,
-    "Lockstep agents are not SCHED_BATCH")."""
+    rounds are latency, each hop a woken thread (docs/decisions.md, "Lockstep agents are not
+    SCHED_BATCH")."""
     if not hasattr(os, "SCHED_BATCH"):
         return
     try:
