@@ -38,7 +38,7 @@ from world.model.scenario_file import default_scenario, load_scenario
 from world.runtime import credentials
 from world.runtime.keys import KeySpace, new_run_id
 from world.runtime.process import World
-from world.runtime.session import StopFlag, StopRequestedError
+from world.runtime.session import RunFailedError, StopFlag, StopRequestedError
 
 MEMBER = str(ROOT / "tests" / "secure_member.py")
 
@@ -112,23 +112,17 @@ def test_in_real_time_a_robot_that_holds_its_tokens_but_is_silent_is_left_out_un
     assert world.dropped == set()
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="FOR THE LEAD (agents/runtime/mailbox.py, the speed helper's file): a lockstep "
-    "round drops a neighbour's best numbered more than one ahead, then waits for it forever",
-)
 def test_a_best_numbered_two_ahead_does_not_hold_a_lockstep_round_for_good() -> None:
     """A forger feeding robot 0 bests of robot 1 one number ahead lets robot 0 run two rounds
-    ahead of robot 4 ... and of its other neighbours: their mailboxes take numbers l and l + 1
-    only, so robot 0's best l + 2 is dropped as 'ahead', and their round l + 2 then waits for it
-    while robot 0 is alive. Here robot 0's mailbox (neighbours 1 and 4) at round 0 gets robot
-    1's best 2: the round of number 2 must get it (or end, bounded, with an error)."""
+    ahead of its other neighbours. Their mailboxes once took numbers l and l + 1 only, so robot
+    0's best l + 2 was dropped as 'ahead' and their round l + 2 waited for it for good. Here a
+    mailbox at round 0 gets neighbour 1's bests 0, 1, 2 at once: every round gets its best; and
+    the forger's copy of a best already received fails the run naming the key."""
     mailbox = mailbox_with_neighbours(AgentOptions(mode="lockstep"))
+    for number in (0, 1, 2):  # two ahead of round 0
+        deliver(mailbox, 1, number)
     for number in (0, 1):
         deliver(mailbox, 4, number)
-    deliver(mailbox, 1, 0)
-    deliver(mailbox, 1, 2)  # two ahead of round 0: dropped today
-    deliver(mailbox, 1, 1)
     exchange = mailbox.exchange(lambda number, plan: None)
     plans = np.zeros((1, mailbox.limits.horizon_steps, 2))
     for number in (0, 1):
@@ -147,6 +141,8 @@ def test_a_best_numbered_two_ahead_does_not_hold_a_lockstep_round_for_good() -> 
         mailbox.stop.signal = signal.SIGTERM  # end the round that waits for good
         worker.join(timeout=2.0)
     assert done, "round 2 still waited for robot 1's best 2 after 0.5 s"
+    with pytest.raises(RunFailedError, match="robot/1/best"):
+        deliver(mailbox, 1, 1)
 
 
 def test_the_router_killed_in_lockstep_fails_the_run_naming_it(

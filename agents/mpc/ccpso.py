@@ -15,7 +15,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agents.mpc.kernels import KernelSearch, KernelSwarm, generation_batch, rollout_batch
+from agents.mpc.kernels import (
+    KernelSearch,
+    KernelSwarm,
+    generation_batch,
+    kernel_work,
+    rollout_batch,
+)
 from agents.mpc.polish import polish_batch
 from agents.mpc.problem import StepProblem, finish_step, neighbourhood
 from agents.mpc.solver import Exchange, StepTiming, shifted_plan
@@ -66,6 +72,15 @@ class Swarm:
                 self.global_ok,
             )
         )
+
+    def kernel_work(self, width: int) -> tuple:
+        """The compiled generation's work arrays for this swarm (a KernelWork for K = width
+        neighbour slots), allocated on its first generation rather than on every one."""
+        work = self.__dict__.get("_kernel_work")
+        if work is None or work[1].shape[1] != width:
+            batch, particles, steps = self.position.shape[:3]
+            work = self.__dict__["_kernel_work"] = kernel_work(batch, particles, width, steps)
+        return work
 
 
 def kernel_search(problem: StepProblem, config: CcpsoConfig) -> tuple:
@@ -133,6 +148,7 @@ def run_generation(
         random_pair,
         inertia,
         config.reevaluate_bests and swarm.generation > 0,
+        swarm.kernel_work(nbr_plans.shape[1]),
     )
     swarm.generation += 1
 
@@ -190,8 +206,11 @@ class CcpsoSearch:
                 if self.config.polish_generations > 0:
                     self.stop_answer = (swarm.generation, self.polished_copy())
                 break
-            for row, rng in enumerate(rngs):
-                rng.random(out=pair[row])
+            if len(rngs) == 1:  # a fresh array is drawn faster than into `out`, same bits
+                pair = rngs[0].random(self.pair.shape)
+            else:
+                for row, rng in enumerate(rngs):
+                    rng.random(out=pair[row])
             run_generation(
                 self.problem, swarm, self.nbr_plans, self.config, pair, self.kernel_search
             )
@@ -223,14 +242,15 @@ class CcpsoSearch:
     def polish(self) -> None:
         """Polish each robot's global best against the neighbours' bests this generation saw:
         the swarm alone cannot resolve the cost's flat omega directions, and the global bests
-        it exchanges then cycle from step to step (docs/decisions.md)."""
-        nbh = neighbourhood(self.problem, self.nbr_plans)
+        it exchanges then cycle from step to step (docs/decisions.md). The neighbourhood is the
+        one the generation just computed (the kernel's work keeps it)."""
+        work = self.swarm.kernel_work(self.nbr_plans.shape[1])
         polish_batch(
             self.problem.kernel_arrays,
             self.kernel_search,
             self.swarm.kernel_arrays,
-            nbh.desired,
-            nbh.nbr_theta,
+            work[0],
+            work[1],
             self.config.polish_iterations,
         )
 

@@ -17,17 +17,27 @@ from __future__ import annotations
 import dataclasses
 import logging
 import os
+import sys
 import time
+from collections.abc import Callable
 
 import numpy as np
 import zenoh
 
 from agents.mpc.problem import step_problem
-from agents.mpc.solver import StepSolver, StepTiming, robot_rng, solve_step, start_step
+from agents.mpc.solver import (
+    Exchange,
+    StepSolver,
+    StepTiming,
+    robot_rng,
+    solve_step,
+    start_step,
+)
 from agents.runtime.clock import GenerationClock
 from agents.runtime.faults import FaultyPublisher
-from agents.runtime.mailbox import Mailbox, ResyncError
+from agents.runtime.mailbox import STALL_ALARM_S, Mailbox, ResyncError
 from agents.runtime.options import AgentOptions, agent_options
+from agents.runtime.trace import RoundTrace, round_trace
 from world.model.plant import aged_plan
 from world.model.scenario import Scenario
 from world.model.steps import StepReport, StepResult, report_from_result
@@ -46,14 +56,13 @@ from world.runtime.session import (
     freeze_heap,
     open_session,
 )
-from world.runtime.wire import encode_best, encode_report
+from world.runtime.wire import encode_report
 
 log = logging.getLogger("agent")
 
 REJOIN_WAIT_S = 1.0
 # Agents run below the world and the router (nice 0), which keep the clock and carry the
-# messages, and as SCHED_BATCH where Linux has it, so a woken agent does not preempt the one
-# computing (docs/decisions.md, "Agents at nice +5").
+# messages (docs/decisions.md, "Agents at nice +5"); in real time also as SCHED_BATCH.
 AGENT_NICENESS = 5
 
 
@@ -115,14 +124,25 @@ def run_agent(
 
 
 def lower_priority() -> None:
-    """This process below the world and the router: AGENT_NICENESS, and SCHED_BATCH where
-    the system has it (neither needs a privilege)."""
+    """This process below the world and the router: AGENT_NICENESS (no privilege needed)."""
     try:
         os.nice(AGENT_NICENESS)
-        if hasattr(os, "SCHED_BATCH"):
-            os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
     except OSError as exc:
         log.warning("cannot lower this agent's priority: %s", exc)
+
+
+def batch_scheduling() -> None:
+    """Every thread of this process SCHED_BATCH where Linux has it (no privilege needed), for a
+    real-time run: a woken agent does not preempt the one computing. Not in lockstep, whose
+    rounds are latency, each hop a woken thread (docs/decisions.md, "Lockstep agents are not
+    SCHED_BATCH")."""
+    if not hasattr(os, "SCHED_BATCH"):
+        return
+    try:
+        for task in os.listdir("/proc/self/task"):  # Zenoh's threads are running already
+            os.sched_setscheduler(int(task), os.SCHED_BATCH, os.sched_param(0))
+    except OSError as exc:
+        log.warning("cannot make this agent SCHED_BATCH: %s", exc)
 
 
 def _run(
@@ -140,6 +160,8 @@ def _run(
     )
     scenario, options = _join(session, keys, robot, inbox, presence, drops, stop, deadline)
     options = dataclasses.replace(options, world_grace_s=world_grace_s)
+    if options.mode == "realtime":
+        batch_scheduling()  # threads started from now on inherit it
     mailbox = Mailbox(
         robot=robot,
         scenario=scenario,
@@ -150,7 +172,14 @@ def _run(
         stop=stop,
         options=options,
     )
-    subscribers, best_pub, report_pub = _declare(session, keys, robot, scenario, inbox, options)
+    # Step 0's states come once every agent is ready: as long as the start-up may take.
+    mailbox.stall_alarm_s = max(STALL_ALARM_S, startup_timeout_s)
+    trace = round_trace(robot)
+    if trace is not None:
+        mailbox.traced(trace)
+    subscribers, best_pub, report_pub = _declare(
+        session, keys, robot, scenario, inbox, options, timed_bests=trace is not None
+    )
     alive = session.liveliness().declare_token(keys.alive_robot(robot))
     # A restarted robot's neighbours may be dead: it waits for them only briefly.
     neighbors = scenario.neighbors[robot]
@@ -165,6 +194,8 @@ def _run(
     try:
         _steps(scenario, robot, mailbox, best_pub, report_pub)
     finally:
+        if trace is not None:
+            trace.save()
         best_pub.close()
         if drops.bad:  # stale ones are expected: in realtime every step ends with some
             log.warning("%s", drops.summary())
@@ -204,17 +235,21 @@ def _declare(
     scenario: Scenario,
     inbox: Inbox,
     options: AgentOptions,
+    *,
+    timed_bests: bool = False,
 ) -> tuple[list, FaultyPublisher, zenoh.Publisher]:
     """Subscribe to its own and its neighbours' states and the neighbours' bests (nothing
-    else); declare its best and report publishers."""
+    else; timed_bests: with the time each came, for a RoundTrace); declare its best and report
+    publishers."""
     neighbors = scenario.neighbors[robot]
+    on_best = inbox.on_timed_sample if timed_bests else inbox.on_sample
     subscribers = [
         session.declare_subscriber(
             keys.state(j),
             (inbox.on_timed_sample if j == robot else inbox.on_sample)(("state", j)),
         )
         for j in (robot, *neighbors)
-    ] + [session.declare_subscriber(keys.best(i), inbox.on_sample(("best", i))) for i in neighbors]
+    ] + [session.declare_subscriber(keys.best(i), on_best(("best", i))) for i in neighbors]
     block = zenoh.CongestionControl.BLOCK
     # Realtime rounds take bests up to max_lag generations old, so a best may wait for Zenoh's
     # 1 ms batching rather than wake the Zenoh thread for every put; lockstep rounds wait for
@@ -284,12 +319,16 @@ def _search(
     """Step k's search, run in rounds with the neighbours until done or (real time) the stop."""
     states = mailbox.wait_states((robot, *scenario.neighbors[robot]))
     problem = step_problem(scenario, k, states, (robot,))
+    encode = mailbox.wire.encode  # encode_best's bytes, the step's fixed ones built once
 
     def publish(number: int, plan: np.ndarray) -> None:
-        best_pub.put(encode_best(k, number, robot, plan))
+        best_pub.put(encode(k, number, robot, plan))
 
     timing = StepTiming()
-    exchange = mailbox.exchange(publish)
+    if mailbox.trace is not None:
+        publish, exchange = _traced_round(mailbox.trace, k, robot, best_pub, mailbox)
+    else:
+        exchange = mailbox.exchange(publish)
     stop_early = None
     if clock is not None:
         clock.begin(mailbox.deadline, tick=mailbox.deadline + mailbox.options.margin_s)
@@ -297,6 +336,32 @@ def _search(
     search = start_step(scenario, problem, previous, rngs, exchange, timing=timing)
     search.run(stop_early)  # one search, which may go on after the report
     return search, timing
+
+
+def _traced_round(
+    trace: RoundTrace, k: int, robot: int, best_pub: FaultyPublisher, mailbox: Mailbox
+) -> tuple[Callable[[int, np.ndarray], None], Exchange]:
+    """The publish and the exchange of step k, timed into `trace` (the same calls)."""
+    clock = time.perf_counter
+    times = [0.0, 0.0, 0.0]
+    encode = mailbox.wire.encode
+
+    def publish(number: int, plan: np.ndarray) -> None:
+        times[0] = clock()
+        trace.begin()
+        payload = encode(k, number, robot, plan)
+        times[1] = clock()
+        best_pub.put(payload)
+        times[2] = clock()
+
+    exchange = mailbox.exchange(publish)
+
+    def traced_exchange(number: int, plans: np.ndarray) -> np.ndarray:
+        out = exchange(number, plans)
+        trace.round(k, number, *times)
+        return out
+
+    return publish, traced_exchange
 
 
 def _report_step(
@@ -361,7 +426,18 @@ def warm_up(scenario: Scenario, robot: int) -> None:
         return np.zeros((1, width, horizon, 2))
 
     rng = [np.random.default_rng(0)]
-    solve_step(short, problem, np.zeros((1, horizon, 2)), rng, no_neighbours)
+    # Loading the kernels makes numba probe for a BLAS by importing scipy.linalg (0.18 CPU-s
+    # and 12 MiB of every agent, an OpenBLAS thread); the kernels call none, so the probe is
+    # told there is none (docs/decisions.md, "Agents start without SciPy's linear algebra").
+    probe = "scipy.linalg.cython_blas"
+    blocked = probe not in sys.modules
+    if blocked:
+        sys.modules[probe] = None  # type: ignore[assignment]
+    try:
+        solve_step(short, problem, np.zeros((1, horizon, 2)), rng, no_neighbours)
+    finally:
+        if blocked:
+            del sys.modules[probe]
 
 
 def _report(
