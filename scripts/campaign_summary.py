@@ -39,6 +39,11 @@ def run_row(case: str, record: RunRecord, done: RunTimes | None) -> dict[str, An
         scenario, record.error, record.input_change_v_mps, record.input_change_omega_radps
     )
     gaps = record.nash_gap[np.isfinite(record.nash_gap)]
+    t_s = np.arange(len(record.nash_gap)) * scenario.run.dt_s
+    judged = np.logical_or.reduce(
+        [(t_s >= start - 1e-9) & (t_s < end - 1e-9) for start, end in scenario_windows(scenario)]
+    )
+    judged_gaps = record.nash_gap[judged][np.isfinite(record.nash_gap[judged])]
     return {
         "case": case,
         "seed": scenario.run.seed,
@@ -54,6 +59,8 @@ def run_row(case: str, record: RunRecord, done: RunTimes | None) -> dict[str, An
         "omega_change_max": float(np.nanmax(still.omega_change)),
         "min_distance_m": float(np.nanmin(record.min_distance_m, initial=np.inf)),
         "nash_gap_mean": float(gaps.mean()) if gaps.size else None,
+        # in the judged windows (half-open, as the input changes): the settled game
+        "nash_gap_judged": float(judged_gaps.mean()) if judged_gaps.size else None,
         "plan_inconsistency": plan_inconsistency(record.plans),
         "reach_s": [  # None: never reached (JSON has no NaN)
             float(v) if math.isfinite(v) else None
@@ -110,6 +117,7 @@ def case_summary(
         "omega_change_max": float(np.max([row["omega_change_max"] for row in rows])),
         "min_distance_m": float(np.min([row["min_distance_m"] for row in rows])),
         "nash_gap_mean": _nanmean([row["nash_gap_mean"] for row in rows]),
+        "nash_gap_judged": _nanmean([row["nash_gap_judged"] for row in rows]),
         "plan_inconsistency": float(np.mean([row["plan_inconsistency"] for row in rows])),
         "window_mean": float(np.mean([row["window_mean"] for row in rows])),
         "window_max": float(np.max([row["window_max"] for row in rows])),
@@ -147,6 +155,7 @@ CSV_FIELDS = (
     "omega_change_max",
     "min_distance_m",
     "nash_gap_mean",
+    "nash_gap_judged",
     "plan_inconsistency",
     "settled_max",
     "window_mean",
