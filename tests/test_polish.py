@@ -153,3 +153,28 @@ def test_a_stopped_search_answers_polished_and_resumes_as_if_never_stopped() -> 
     assert np.any(answer.cost < stopped.swarm.global_cost)
     stopped.run()
     np.testing.assert_array_equal(stopped.result().plan, whole.result().plan)
+
+
+@pytest.mark.parametrize("polish_generations", [0, 10])
+def test_an_agents_warm_up_hides_scipys_blas_only_when_nothing_needs_it(
+    polish_generations: int, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The polish's kernel solves with LAPACK: with the probe blocked a cold numba cache
+    cannot compile it (a fresh checkout's first run failed so)."""
+    import sys
+
+    from agents.runtime import agent
+
+    probe = "scipy.linalg.cython_blas"
+    monkeypatch.delitem(sys.modules, probe, raising=False)
+    seen: list[bool] = []
+    monkeypatch.setattr(
+        agent, "solve_step", lambda *args: seen.append(sys.modules.get(probe, 0) is None)
+    )
+    scenario = default_scenario(5)
+    scenario = dataclasses.replace(
+        scenario, ccpso=dataclasses.replace(scenario.ccpso, polish_generations=polish_generations)
+    )
+    agent.warm_up(scenario, 0)
+    assert seen == [polish_generations == 0]
+    assert probe not in sys.modules or sys.modules[probe] is not None

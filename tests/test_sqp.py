@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import fields
 
@@ -197,3 +198,22 @@ def test_two_exchanges_over_zenoh_equal_in_process_and_judge_against_the_second(
     # The second round starts from the first's answers: more iterations in all, another plan.
     assert two.generations.sum() > one.generations.sum()
     assert not np.array_equal(two.plans, one.plans)
+
+
+def test_an_sqp_agent_warms_up_its_solver_before_the_run(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Unwarmed, a real-time SQP agent's first steps (SciPy's and the oracle's loading) missed
+    their deadlines until the world left every robot out."""
+    from agents.runtime import agent
+
+    calls: list[tuple[str, int]] = []
+    monkeypatch.setattr(
+        agent,
+        "solve_step",
+        lambda scenario, *args: calls.append((scenario.mpc.optimizer, scenario.mpc.sqp_exchanges)),
+    )
+    scenario = default_scenario(5)
+    scenario = dataclasses.replace(
+        scenario, mpc=dataclasses.replace(scenario.mpc, optimizer="sqp", sqp_exchanges=2)
+    )
+    agent.warm_up(scenario, 0)
+    assert calls == [("sqp", 1)]

@@ -413,11 +413,15 @@ def _refine(search: StepSolver, clock: GenerationClock, mailbox: Mailbox) -> Ste
 
 
 def warm_up(scenario: Scenario, robot: int) -> None:
-    """Load the compiled kernels before the run starts: one throwaway step of two generations
-    (its own random stream; the robot's stream is untouched)."""
-    if scenario.mpc.optimizer != "ccpso":
-        return
-    short = dataclasses.replace(scenario, ccpso=dataclasses.replace(scenario.ccpso, generations=2))
+    """Load the compiled kernels and the optimiser's libraries before the run starts: one
+    throwaway step (CCPSO: two generations; SQP and the exact responses: one exchange), its
+    own random stream (the robot's is untouched). Unwarmed, the first real-time steps of an
+    SQP agent missed their deadlines for over a second."""
+    short = dataclasses.replace(
+        scenario,
+        ccpso=dataclasses.replace(scenario.ccpso, generations=2),
+        mpc=dataclasses.replace(scenario.mpc, sqp_exchanges=1),
+    )
     problem = step_problem(short, 0, np.array(short.initial), (robot,))
     width = short.neighbor_table()[0].shape[1]
     horizon = short.mpc.horizon_steps
@@ -427,10 +431,11 @@ def warm_up(scenario: Scenario, robot: int) -> None:
 
     rng = [np.random.default_rng(0)]
     # Loading the kernels makes numba probe for a BLAS by importing scipy.linalg (0.18 CPU-s
-    # and 12 MiB of every agent, an OpenBLAS thread); the kernels call none, so the probe is
-    # told there is none (docs/decisions.md, "Agents start without SciPy's linear algebra").
+    # and 12 MiB of every agent, an OpenBLAS thread). The swarm's kernels call none, so then
+    # the probe is told there is none; the polish solves with LAPACK and needs it
+    # (docs/decisions.md, "Agents start without SciPy's linear algebra").
     probe = "scipy.linalg.cython_blas"
-    blocked = probe not in sys.modules
+    blocked = probe not in sys.modules and short.ccpso.polish_generations == 0
     if blocked:
         sys.modules[probe] = None  # type: ignore[assignment]
     try:
