@@ -15,7 +15,6 @@ import queue
 import signal
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -36,7 +35,7 @@ from world.runtime.members import (
     robot_member,
 )
 from world.runtime.session import Presence, StopFlag
-from world.runtime.spawn import child_environment
+from world.runtime.spawn import child_environment, run_folder
 from world.runtime.telemetry import decode_telemetry
 from world.runtime.wire import Limits
 
@@ -131,7 +130,7 @@ def run_distributed(
     stop = StopFlag().install()
     children = Children()
     logger: subprocess.Popen[bytes] | None = None
-    with tempfile.TemporaryDirectory(prefix="ccmpc-") as tmp:
+    with run_folder("run") as tmp:
         scenario_file = Path(tmp) / "scenario.json"
         scenario_file.write_text(scenario.to_json())
         common = ["--run-id", keys.run_id, "--prefix", keys.prefix]

@@ -11,7 +11,6 @@ import argparse
 import contextlib
 import dataclasses
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -43,6 +42,7 @@ from world.runtime.codec import WireError
 from world.runtime.keys import DEFAULT_PREFIX, KeySpace, new_run_id
 from world.runtime.options import add_run_option_arguments, run_options_from_args
 from world.runtime.served import check_served_size
+from world.runtime.spawn import run_folder
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -164,7 +164,7 @@ def main(argv: list[str] | None = None) -> int:
         fail(str(exc))
     lease = ["--lease", f"{args.lease:g}"]
     world_argv = [*options.world_argv(), *lease]
-    with tempfile.TemporaryDirectory(prefix="ccmpc-credentials-") as tmp:
+    with run_folder("credentials") as tmp:
         if network.router_listen is not None:
             try:
                 network = prepare_credentials(network, Path(tmp) / "run", keys, robots)

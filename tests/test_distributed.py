@@ -10,6 +10,7 @@ import json
 import os
 import re
 import signal
+import tempfile
 import time
 from pathlib import Path
 
@@ -29,6 +30,7 @@ from agents.inprocess import run_inprocess
 from world.model.record import RunRecord
 from world.model.scenario import Scenario
 from world.model.scenario_file import load_scenario, with_overrides
+from world.runtime.spawn import remove_orphaned_folders
 
 # ---------------------------------------------------------------------------------------------
 # Equivalence
@@ -200,6 +202,28 @@ def test_a_killed_agent_is_named_and_the_launcher_exits_nonzero(
     assert code == 1
     assert f"agent 1 (pid {victim}) was killed by SIGKILL" in stderr.text
     assert group_gone(launcher.pid)
+
+
+def test_a_sigkilled_launchers_folder_is_removed_by_the_next_launch(
+    tmp_path: Path, scenario_file: ScenarioFile, processes: Processes
+) -> None:
+    """SIGKILL cleans nothing up: the launcher's scenario folder (with --router, its private
+    keys) stays until a later launch finds its pid gone (once it stayed for good)."""
+    toml = scenario_file(duration_s=40.0, particles=8, generations=10)
+    launcher = processes.launch("--scenario", str(toml), "--out", str(tmp_path / "run.npz"))
+    stderr = Stderr(launcher)
+    stderr.wait_steps(2)
+    left = list(Path(tempfile.gettempdir()).glob(f"ccmpc-run-{launcher.pid}-*"))
+    assert len(left) == 1 and (left[0] / "scenario.json").is_file()
+    os.killpg(launcher.pid, signal.SIGKILL)
+    launcher.wait(timeout=10)
+    deadline = time.perf_counter() + 10
+    while not group_gone(launcher.pid):
+        assert time.perf_counter() < deadline
+        time.sleep(0.05)
+    assert left[0].is_dir()
+    assert left[0] in remove_orphaned_folders()
+    assert not left[0].exists()
 
 
 def test_when_every_robot_is_gone_the_world_fails_and_keeps_the_steps_done(

@@ -7,6 +7,7 @@ restarted or resumed one rejoins), with margins for a loaded 2-core machine.
 
 from __future__ import annotations
 
+import dataclasses
 import gc
 import os
 import signal
@@ -28,12 +29,13 @@ from mailboxes import (
 from recordings import read_rrd, verify
 
 from agents.runtime.mailbox import Mailbox
-from agents.runtime.options import AgentOptions
+from agents.runtime.options import AgentOptions, resolved
 from scripts.cli import find_child
 from viz import recording as rec
 from world.model.convergence import THRESHOLD
 from world.model.record import RunRecord
 from world.model.scenario_file import default_scenario
+from world.runtime.options import DEFAULT_MAX_LAG
 from world.runtime.session import RunFailedError, freeze_heap
 from world.runtime.wire import encode_best, encode_state
 
@@ -294,6 +296,19 @@ def test_step_0_has_a_lead_in_before_its_tick(
     assert record.deadline_met.all() and not record.input_missing.any()
     assert (record.input_slack_s[0] > DT_S).all(), record.input_slack_s[0]
     assert record.tick_late_s.max() < DT_S
+
+
+@pytest.mark.parametrize(("optimizer", "lag"), [("ccpso", DEFAULT_MAX_LAG), ("sqp", 0)])
+def test_realtime_sqp_waits_for_every_exchange_by_default(optimizer: str, lag: int) -> None:
+    """SQP's two exchanges are whole solves: with CCPSO's lag of 3 its rounds used the opening
+    plans, and it cycled (E_T 2.90, not settled, against 2.70 and settled waiting)."""
+    scenario = default_scenario(5)
+    scenario = dataclasses.replace(
+        scenario, mpc=dataclasses.replace(scenario.mpc, optimizer=optimizer)
+    )
+    assert resolved(AgentOptions(mode="realtime"), scenario).max_lag == lag
+    assert resolved(AgentOptions(mode="realtime", max_lag=5), scenario).max_lag == 5
+    assert resolved(AgentOptions(mode="lockstep"), scenario).max_lag is None
 
 
 def test_a_realtime_round_uses_bests_within_the_lag_without_waiting() -> None:

@@ -24,7 +24,8 @@ class AgentOptions:
     latest it has (None: wait while the neighbour is alive; lockstep without faults only);
     max_lag: realtime, a round of number l waits only for neighbours whose newest best of the
     step is older than l - max_lag, and uses each one's newest (None: DEFAULT_MAX_LAG in
-    realtime; lockstep rounds always wait for number l itself, so runs are reproducible);
+    realtime CCPSO, 0 for the other optimisers; lockstep rounds always wait for number l
+    itself, so runs are reproducible);
     world_grace_s: how long the world's token may be gone (a link lost and coming back)
     before this agent gives up; rejoin: a restarted agent, whose neighbours may be dead;
     refine: realtime CCPSO, after the report at the safe stop go on with the step's
@@ -48,7 +49,11 @@ def resolved(options: AgentOptions, scenario: Scenario) -> AgentOptions:
     if options.round_budget_s is None and (options.mode == "realtime" or faults):
         options = dataclasses.replace(options, round_budget_s=DEFAULT_ROUND_BUDGET_S)
     if options.max_lag is None and options.mode == "realtime":
-        options = dataclasses.replace(options, max_lag=DEFAULT_MAX_LAG)
+        # CCPSO's rounds are a hundred small steps; SQP's and the exact responses' are a few
+        # whole solves, each of which must see the last (docs/decisions.md, "Real-time SQP
+        # waits for every exchange").
+        lag = DEFAULT_MAX_LAG if scenario.mpc.optimizer == "ccpso" else 0
+        options = dataclasses.replace(options, max_lag=lag)
     return options
 
 

@@ -145,7 +145,8 @@ def add_run_option_arguments(parser: argparse.ArgumentParser | Any) -> None:
         type=int,
         metavar="GENERATIONS",
         help="realtime: a round waits only for a neighbour whose newest best of the step is "
-        f"more than this many generations behind (default: {DEFAULT_MAX_LAG})",
+        f"more than this many generations behind (default: {DEFAULT_MAX_LAG} for CCPSO, 0 for "
+        "SQP and the exact responses, whose few exchanges are whole solves)",
     )
     parser.add_argument(
         "--no-refine",
