@@ -21,8 +21,8 @@ NEEDS_EXTRA = {
 
 
 def find_child(parent: int, marker: str) -> int | None:
-    """The pid of a child process of `parent` whose command line contains `marker` (arguments
-    are NUL-separated there, e.g. "--robot\x001\x00"), or None."""
+    """The pid of a child process of `parent` whose command line contains `marker` (e.g.
+    "--robot\x001\x00"; a NUL matches a space too, as in a forked agent's), or None."""
     for entry in Path("/proc").iterdir():
         if not entry.name.isdigit():
             continue
@@ -31,7 +31,9 @@ def find_child(parent: int, marker: str) -> int | None:
             cmdline = (entry / "cmdline").read_text()
         except OSError:
             continue
-        if int(stat.rsplit(")", 1)[1].split()[1]) == parent and marker in cmdline:
+        words = cmdline.replace("\x00", " ").rstrip(" ") + " "
+        wanted = marker.replace("\x00", " ")
+        if int(stat.rsplit(")", 1)[1].split()[1]) == parent and wanted in words:
             return int(entry.name)
     return None
 

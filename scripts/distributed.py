@@ -11,13 +11,17 @@ is named with its exit status and the launcher exits non-zero.
 from __future__ import annotations
 
 import contextlib
+import logging
+import os
 import queue
 import signal
 import subprocess
 import sys
 import time
+import traceback
 from pathlib import Path
 
+import setproctitle
 import zenoh
 
 from scripts.cli import ProgressBar
@@ -66,8 +70,56 @@ def compile_kernels(scenario: Scenario) -> None:
         )
 
 
+class ForkedAgent:
+    """An agent forked from the launcher, with the part of `subprocess.Popen`'s interface that
+    `Children` uses."""
+
+    def __init__(self, pid: int, args: list[str]) -> None:
+        self.pid, self.args = pid, args
+        self.returncode: int | None = None
+
+    def poll(self) -> int | None:
+        if self.returncode is None:
+            pid, status = os.waitpid(self.pid, os.WNOHANG)
+            if pid:
+                self.returncode = os.waitstatus_to_exitcode(status)
+        return self.returncode
+
+    def wait(self, timeout: float | None = None) -> int:
+        deadline = None if timeout is None else time.perf_counter() + timeout
+        while self.poll() is None:
+            if deadline is not None and time.perf_counter() > deadline:
+                raise subprocess.TimeoutExpired(self.args, timeout or 0.0)
+            time.sleep(0.01)
+        return self.returncode  # type: ignore[return-value]
+
+    def send_signal(self, signum: int) -> None:
+        if self.poll() is None:
+            os.kill(self.pid, signum)
+
+    def kill(self) -> None:
+        self.send_signal(signal.SIGKILL)
+
+
+def _forked_agent(argv: list[str]) -> int:
+    """A forked child's life as `python -m agents *argv`: the launcher's signal handlers,
+    stdin and logging undone, its command line shown as the agent's."""
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, signal.SIG_DFL)
+    devnull = os.open(os.devnull, os.O_RDONLY)
+    os.dup2(devnull, 0)
+    os.close(devnull)
+    setproctitle.setproctitle(" ".join([sys.executable, "-m", "agents", *argv]))
+    logging.root.handlers.clear()
+    from agents.__main__ import main
+
+    return main(argv)
+
+
 class Children:
-    """The run's processes by name, started fresh (never forked from a Zenoh session)."""
+    """The run's processes by name: the world, the router and the logger started fresh; the
+    agents forked from this process before it opens any Zenoh session, so they share its
+    imports and loaded kernels (a restarted agent starts fresh)."""
 
     def __init__(self) -> None:
         self.procs: dict[str, subprocess.Popen[bytes]] = {}
@@ -84,6 +136,27 @@ class Children:
             stdin=subprocess.DEVNULL,
             stdout=subprocess.DEVNULL if quiet else None,
         )
+
+    def fork_agent(self, name: str, options: list[str]) -> None:
+        """Agent `name` as `python -m agents *options`, forked (docs/decisions.md, "Agents
+        forked from the launcher"). Only before this process opens a Zenoh session."""
+        self.commands[name] = ("agents", options)
+        sys.stdout.flush()
+        sys.stderr.flush()
+        pid = os.fork()
+        if pid == 0:  # the child never returns into the launcher's code
+            code = EXIT_FAILED
+            try:
+                code = _forked_agent(options)
+            except SystemExit as exc:  # argparse's exit on bad flags
+                code = exc.code if isinstance(exc.code, int) else EXIT_FAILED
+            except BaseException:
+                traceback.print_exc()
+            finally:
+                sys.stdout.flush()
+                sys.stderr.flush()
+                os._exit(code)
+        self.procs[name] = ForkedAgent(pid, [sys.executable, "-m", "agents", *options])
 
     def exited(self) -> dict[str, int]:
         return {n: p.returncode for n, p in self.procs.items() if p.poll() is not None}
@@ -147,7 +220,7 @@ def run_distributed(
         for j in range(scenario.robot_count):
             agent = [*common, "--robot", str(j), *network.agent, *(agent_options or [])]
             agent += network.member_argv(robot_member(j))
-            children.start(f"agent {j}", "agents", agent)
+            children.fork_agent(f"agent {j}", agent)
         supervisor = Supervisor(
             scenario, keys, children, stop, startup_timeout_s=startup_timeout_s, restart=restart
         )

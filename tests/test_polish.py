@@ -155,6 +155,44 @@ def test_a_stopped_search_answers_polished_and_resumes_as_if_never_stopped() -> 
     np.testing.assert_array_equal(stopped.result().plan, whole.result().plan)
 
 
+def test_a_stop_foreseen_starts_the_polish_before_it() -> None:
+    """Real time: a stop_early that can say the stop is near (the agent's clock) has the last
+    polish_generations before the stop polished; a plain one only the last of L (a real-time
+    step cut to 16 generations had none, and did not settle)."""
+    base = default_scenario()
+    scenario = dataclasses.replace(
+        base, ccpso=dataclasses.replace(base.ccpso, generations=20, polish_generations=5)
+    )
+    states = np.asarray(scenario.initial, dtype=float)
+    problem = step_problem(scenario, 3, states, tuple(range(5)))
+    previous = np.zeros((5, 10, 2))
+    fixed = np.broadcast_to([0.2, 0.0], (5, 2, 10, 2)).copy()
+
+    def search() -> CcpsoSearch:
+        rngs = [robot_rng(0, j) for j in range(5)]
+        return CcpsoSearch(scenario, problem, previous, rngs, lambda number, plans: fixed)
+
+    class Foreseen:  # stops before generation 11, and knows it 5 generations ahead
+        def __init__(self, search: CcpsoSearch) -> None:
+            self.search = search
+
+        def __call__(self, generation: int) -> bool:
+            return generation > 10
+
+        def near_stop(self, generations: int) -> bool:
+            return self.search.generations + generations > 10
+
+    plain, foreseen = search(), search()
+    plain.run(lambda generation: generation > 10)
+    foreseen.run(Foreseen(foreseen))
+    assert not plain.polishing and foreseen.polishing
+    # generations 1-5 alike (the same streams), 6-10 polished
+    np.testing.assert_array_equal(foreseen.history[:, :5], plain.history[:, :5])
+    assert np.all(foreseen.history[:, 5:10] <= plain.history[:, 5:10] + 1e-12)
+    assert np.all(foreseen.result().cost <= plain.result().cost + 1e-12)
+    assert np.all(foreseen.swarm.global_ok)
+
+
 @pytest.mark.parametrize("polish_generations", [0, 10])
 def test_an_agents_warm_up_hides_scipys_blas_only_when_nothing_needs_it(
     polish_generations: int, monkeypatch: pytest.MonkeyPatch

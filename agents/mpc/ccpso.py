@@ -184,6 +184,9 @@ class CcpsoSearch:
         self.kernel_search = kernel_search(problem, self.config)
         # (generations run, (plan, ok)) of the answer polished at the last early stop
         self.stop_answer: tuple[int, tuple[np.ndarray, np.ndarray]] | None = None
+        # from the first polished generation on, every one is (the last P of L, or of a
+        # real-time search, those before its stop)
+        self.polishing = False
 
     @property
     def generations(self) -> int:
@@ -199,8 +202,13 @@ class CcpsoSearch:
         """Run generations until all L are done or stop_early(l) says True; it is asked before
         each generation l >= 2 (the anytime property: every global best is a repaired plan).
         A stopped search answers with its global best polished once against the neighbours'
-        latest bests (a copy: going on is the search run through)."""
+        latest bests (a copy: going on is the search run through). A stop_early with
+        near_stop(n) (real time) has the polish start as the stop it foresees comes within
+        polish_generations, or as many generations as the swarm has run, if fewer
+        (docs/decisions.md, "The polish before a real-time stop")."""
         swarm, rngs, pair = self.swarm, self.rngs, self.pair
+        config = self.config
+        near_stop = getattr(stop_early, "near_stop", None)
         for generation in range(swarm.generation + 1, self.config.generations + 1):
             if stop_early is not None and generation > 1 and stop_early(generation):
                 if self.config.polish_generations > 0:
@@ -214,7 +222,11 @@ class CcpsoSearch:
             run_generation(
                 self.problem, swarm, self.nbr_plans, self.config, pair, self.kernel_search
             )
-            if generation > self.config.generations - self.config.polish_generations:
+            if config.polish_generations > 0 and not self.polishing:
+                self.polishing = generation > config.generations - config.polish_generations or (
+                    near_stop is not None and near_stop(min(config.polish_generations, generation))
+                )
+            if self.polishing:
                 self.polish()
             self.history[:, generation - 1] = swarm.global_cost
             self.nbr_plans = self.exchange(generation, swarm.global_best)

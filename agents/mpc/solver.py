@@ -25,7 +25,9 @@ from world.model.steps import StepResult
 # Number 0 is each robot's opening plan (its shifted previous plan), l >= 1 its plan after
 # round l (CCPSO: its global best after generation l).
 Exchange = Callable[[int, np.ndarray], np.ndarray]
-# stop_early(l) -> True to stop before round l (the anytime stop of real time).
+# stop_early(l) -> True to stop before round l (the anytime stop of real time). One that also
+# has near_stop(n) -> whether the stop comes within n more rounds lets CCPSO polish its last
+# rounds before the stop, as it does its last rounds of L (agents/runtime/clock.py).
 StopEarly = Callable[[int], bool]
 
 # Optimiser name -> (module, class); imported on first use, so SciPy loads only where SQP runs.

@@ -332,7 +332,7 @@ def _search(
     stop_early = None
     if clock is not None:
         clock.begin(mailbox.deadline, tick=mailbox.deadline + mailbox.options.margin_s)
-        exchange, stop_early = clock.timed(exchange), clock.stop_early
+        exchange, stop_early = clock.timed(exchange), clock
     search = start_step(scenario, problem, previous, rngs, exchange, timing=timing)
     search.run(stop_early)  # one search, which may go on after the report
     return search, timing

@@ -60,6 +60,17 @@ class GenerationClock:
             return True
         return False
 
+    def __call__(self, generation: int) -> bool:
+        """The clock as the search's stop_early (with near_stop)."""
+        return self.stop_early(generation)
+
+    def near_stop(self, generations: int) -> bool:
+        """Whether the stop comes within `generations` more generations at the slowest's pace."""
+        if self.deadline is None:
+            return False
+        spare_s = (generations + GENERATION_SAFETY) * self.slowest_s + self.finish_s
+        return time.perf_counter() + spare_s > self.deadline
+
     def can_refine(self) -> bool:
         """Time for one more generation, and a final report, before the tick, in a step after
         the agent's first: in its first no finish has been timed yet, for it or for the others
