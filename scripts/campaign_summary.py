@@ -40,10 +40,10 @@ def run_row(case: str, record: RunRecord, done: RunTimes | None) -> dict[str, An
     )
     gaps = record.nash_gap[np.isfinite(record.nash_gap)]
     t_s = np.arange(len(record.nash_gap)) * scenario.run.dt_s
-    judged = np.logical_or.reduce(
+    in_windows = np.logical_or.reduce(
         [(t_s >= start - 1e-9) & (t_s < end - 1e-9) for start, end in scenario_windows(scenario)]
     )
-    judged_gaps = record.nash_gap[judged][np.isfinite(record.nash_gap[judged])]
+    judged_gaps = record.nash_gap[in_windows][np.isfinite(record.nash_gap[in_windows])]
     return {
         "case": case,
         "seed": scenario.run.seed,
