@@ -3,10 +3,15 @@
     python -m scripts.screenshot                   # run the paper scenario in-process (~1 min)
     python -m scripts.screenshot --record run.npz  # or replay a record you already have
 
+    python -m scripts.screenshot --record run.npz --web  # in the web viewer, in Chromium
+
 Needs the `rerun` command on PATH (activate the virtual environment) and the headless
 screenshot tool (default: ../shared/tools/screenshot-rrd beside the repository, or $SCREENSHOT_RRD).
 The recording is compacted (`rerun rrd optimize`) first, so the headless viewer has it loaded
-before it takes the picture; of three pictures the one with the most drawn on it is kept.
+before it takes the picture; of three pictures the one with the most drawn on it is kept. The
+headless native viewer takes its picture after a fixed few frames, and a long recording may not
+be drawn by then: `--web` serves the record to the web viewer instead, opens it in Debian's
+Chromium (playwright, `pip install playwright`) and waits until the picture stops changing.
 """
 
 from __future__ import annotations
@@ -14,9 +19,11 @@ from __future__ import annotations
 import argparse
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -30,6 +37,9 @@ DEFAULT_OUT = ROOT / "viz" / "screenshot.png"
 DEFAULT_TOOL = ROOT.parent / "shared" / "tools" / "screenshot-rrd"
 SIZE = "1600x1000"
 TRIES = 3
+CHROMIUM = Path("/usr/bin/chromium")
+CHROMIUM_ARGS = ["--use-angle=swiftshader", "--no-sandbox", "--disable-background-networking"]
+WEB_WAIT_S = 120.0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -39,7 +49,52 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help="PNG (default: %(default)s)")
     parser.add_argument("--keep-rrd", type=Path, help="also keep the recording here")
     parser.add_argument("--size", default=SIZE, help="viewer window (default: %(default)s)")
+    parser.add_argument(
+        "--web", action="store_true", help="in the web viewer, in Chromium (see above)"
+    )
     return parser
+
+
+def web_screenshot(record: Path, out: Path, size: str, env: dict[str, str]) -> None:
+    """The record served to the web viewer (`python -m viz --serve-web`) and photographed in
+    Chromium once two pictures 3 s apart are the same (at most WEB_WAIT_S)."""
+    from playwright.sync_api import sync_playwright
+
+    from scripts.network import free_port
+
+    grpc, web = free_port(), free_port()
+    serve = [sys.executable, "-m", "viz", "--record", str(record), "--serve-web"]
+    serve += ["--grpc-port", str(grpc), "--web-port", str(web)]
+    server = subprocess.Popen(serve, env=env, cwd=ROOT, stderr=subprocess.PIPE, text=True)
+    try:
+        url = None
+        assert server.stderr is not None
+        for line in server.stderr:
+            if "web viewer at " in line:
+                url = line.split("web viewer at ", 1)[1].strip()
+                break
+        if url is None:
+            fail("the web viewer did not start")
+        width, height = (int(v) for v in size.split("x"))
+        with sync_playwright() as pw:
+            browser = pw.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
+            page = browser.new_page(viewport={"width": width, "height": height})
+            page.goto(f"{url}&renderer=webgl")
+            previous, deadline = b"", time.monotonic() + WEB_WAIT_S
+            while time.monotonic() < deadline:
+                time.sleep(3.0)
+                picture = page.screenshot()
+                if picture == previous:
+                    break
+                previous = picture
+            out.write_bytes(previous)
+            browser.close()
+    finally:
+        server.send_signal(signal.SIGINT)
+        try:
+            server.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            server.kill()
 
 
 def drawn_fraction(png: Path) -> float:
@@ -92,6 +147,10 @@ def main(argv: list[str] | None = None) -> int:
             )
         if args.keep_rrd is not None:
             shutil.copyfile(compact, args.keep_rrd)
+        if args.web:
+            web_screenshot(record, args.out, args.size, env)
+            print(args.out)
+            return 0
         best: tuple[float, Path] | None = None
         for i in range(TRIES):
             shot = Path(tmp) / f"shot{i}.png"

@@ -117,7 +117,8 @@ def test_world_router_and_client_agents_that_know_only_endpoint_run_id_index(
 def test_rogue_publisher_changes_nothing_and_every_message_is_counted(
     tmp_path: Path, scenario_file: ScenarioFile, processes: Processes, endpoint: str
 ) -> None:
-    toml = scenario_file(duration_s=12.0, particles=4, generations=4)  # 60 cheap steps
+    # 200 cheap steps: forked agents are ready within a second, and the rogue must see them
+    toml = scenario_file(duration_s=40.0, particles=4, generations=4)
     scenario = load_scenario(toml)
     resolved = tmp_path / "resolved.json"
     resolved.write_text(scenario.to_json())
@@ -137,6 +138,7 @@ def test_rogue_publisher_changes_nothing_and_every_message_is_counted(
     code, stdout, rogue_err = finish(rogue)
     assert code == 0, rogue_err
     report = json.loads(stdout)
+    print(f"the rogue sent its garbage by step {report['sent_by_step']} of {scenario.step_count}")
     assert report["sent_by_step"] <= scenario.step_count - 20, "the rogue was too late to judge"
 
     record = RunRecord.load(out)
