@@ -65,11 +65,13 @@ def web_screenshot(record: Path, out: Path, size: str, env: dict[str, str]) -> N
     grpc, web = free_port(), free_port()
     serve = [sys.executable, "-m", "viz", "--record", str(record), "--serve-web"]
     serve += ["--grpc-port", str(grpc), "--web-port", str(web)]
-    server = subprocess.Popen(serve, env=env, cwd=ROOT, stderr=subprocess.PIPE, text=True)
+    server = subprocess.Popen(
+        serve, env=env, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+    )
     try:
         url = None
-        assert server.stderr is not None
-        for line in server.stderr:
+        assert server.stdout is not None
+        for line in server.stdout:
             if "web viewer at " in line:
                 url = line.split("web viewer at ", 1)[1].strip()
                 break
@@ -87,8 +89,8 @@ def web_screenshot(record: Path, out: Path, size: str, env: dict[str, str]) -> N
                 if picture == previous:
                     break
                 previous = picture
-            out.write_bytes(previous)
             browser.close()
+        out.write_bytes(previous)
     finally:
         server.send_signal(signal.SIGINT)
         try:
