@@ -131,21 +131,22 @@ def test_a_polished_search_keeps_a_repaired_better_global_best_and_is_determinis
     assert np.all(polished.swarm.global_ok)
 
 
-def test_a_stopped_search_answers_polished_and_resumes_as_if_never_stopped() -> None:
+def short_search() -> CcpsoSearch:
+    """Five robots' search of 20 generations, the last 5 polished, their neighbours' plans
+    held fixed; the same random streams every time."""
     base = default_scenario()
     scenario = dataclasses.replace(
         base, ccpso=dataclasses.replace(base.ccpso, generations=20, polish_generations=5)
     )
     states = np.asarray(scenario.initial, dtype=float)
     problem = step_problem(scenario, 3, states, tuple(range(5)))
-    previous = np.zeros((5, 10, 2))
     fixed = np.broadcast_to([0.2, 0.0], (5, 2, 10, 2)).copy()
+    rngs = [robot_rng(0, j) for j in range(5)]
+    return CcpsoSearch(scenario, problem, np.zeros((5, 10, 2)), rngs, lambda number, plans: fixed)
 
-    def search() -> CcpsoSearch:
-        rngs = [robot_rng(0, j) for j in range(5)]
-        return CcpsoSearch(scenario, problem, previous, rngs, lambda number, plans: fixed)
 
-    whole, stopped = search(), search()
+def test_a_stopped_search_answers_polished_and_resumes_as_if_never_stopped() -> None:
+    whole, stopped = short_search(), short_search()
     whole.run()
     stopped.run(lambda generation: generation > 6)
     answer = stopped.result()
@@ -159,18 +160,6 @@ def test_a_stop_foreseen_starts_the_polish_before_it() -> None:
     """Real time: a stop_early that can say the stop is near (the agent's clock) has the last
     polish_generations before the stop polished; a plain one only the last of L (a real-time
     step cut to 16 generations had none, and did not settle)."""
-    base = default_scenario()
-    scenario = dataclasses.replace(
-        base, ccpso=dataclasses.replace(base.ccpso, generations=20, polish_generations=5)
-    )
-    states = np.asarray(scenario.initial, dtype=float)
-    problem = step_problem(scenario, 3, states, tuple(range(5)))
-    previous = np.zeros((5, 10, 2))
-    fixed = np.broadcast_to([0.2, 0.0], (5, 2, 10, 2)).copy()
-
-    def search() -> CcpsoSearch:
-        rngs = [robot_rng(0, j) for j in range(5)]
-        return CcpsoSearch(scenario, problem, previous, rngs, lambda number, plans: fixed)
 
     class Foreseen:  # stops before generation 11, and knows it 5 generations ahead
         def __init__(self, search: CcpsoSearch) -> None:
@@ -182,7 +171,7 @@ def test_a_stop_foreseen_starts_the_polish_before_it() -> None:
         def near_stop(self, generations: int) -> bool:
             return self.search.generations + generations > 10
 
-    plain, foreseen = search(), search()
+    plain, foreseen = short_search(), short_search()
     plain.run(lambda generation: generation > 10)
     foreseen.run(Foreseen(foreseen))
     assert not plain.polishing and foreseen.polishing
