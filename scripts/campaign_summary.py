@@ -21,6 +21,7 @@ from world.model.convergence import (
     scenario_reach_times,
     scenario_settled_max,
     scenario_windows,
+    window_steps,
 )
 from world.model.record import RunRecord
 
@@ -39,11 +40,8 @@ def run_row(case: str, record: RunRecord, done: RunTimes | None) -> dict[str, An
         scenario, record.error, record.input_change_v_mps, record.input_change_omega_radps
     )
     gaps = record.nash_gap[np.isfinite(record.nash_gap)]
-    t_s = np.arange(len(record.nash_gap)) * scenario.run.dt_s
-    in_windows = np.logical_or.reduce(
-        [(t_s >= start - 1e-9) & (t_s < end - 1e-9) for start, end in scenario_windows(scenario)]
-    )
-    judged_gaps = record.nash_gap[in_windows][np.isfinite(record.nash_gap[in_windows])]
+    judged_gaps = record.nash_gap[window_steps(scenario, len(record.nash_gap)).any(axis=0)]
+    judged_gaps = judged_gaps[np.isfinite(judged_gaps)]
     return {
         "case": case,
         "seed": scenario.run.seed,

@@ -158,6 +158,14 @@ class Settling:
     settled: bool
 
 
+def window_steps(scenario: Scenario, step_count: int) -> np.ndarray:
+    """(W, step_count) whether step k's t_k lies in each judged window [start, end): the steps
+    whose inputs (and per-step diagnostics) a window judges."""
+    t_s = np.arange(step_count) * scenario.run.dt_s
+    windows = scenario_windows(scenario).reshape(-1, 2)
+    return (t_s >= windows[:, :1] - _TIME_SLACK_S) & (t_s < windows[:, 1:] - _TIME_SLACK_S)
+
+
 def judge_settling(
     scenario: Scenario, error: np.ndarray, v_change: np.ndarray, omega_change: np.ndarray
 ) -> Settling:
@@ -166,11 +174,9 @@ def judge_settling(
     windows = scenario_windows(scenario)
     dt_s = scenario.run.dt_s
     t_error = np.arange(len(error)) * dt_s
-    t_input = np.arange(len(v_change)) * dt_s
     error_max, v_mean, omega_mean = [], [], []
-    for start, end in windows:
+    for (start, end), steps in zip(windows, window_steps(scenario, len(v_change)), strict=True):
         samples = (t_error >= start - _TIME_SLACK_S) & (t_error <= end + _TIME_SLACK_S)
-        steps = (t_input >= start - _TIME_SLACK_S) & (t_input < end - _TIME_SLACK_S)
         error_max.append(error[samples].max() if samples.any() else np.nan)
         v_mean.append(v_change[steps].mean() if steps.any() else np.nan)
         omega_mean.append(omega_change[steps].mean() if steps.any() else np.nan)
