@@ -99,6 +99,16 @@ def web_screenshot(record: Path, out: Path, size: str, env: dict[str, str]) -> N
             server.kill()
 
 
+def check_web() -> None:
+    """--web's browser, before any work: one line and exit 2 if it is missing."""
+    try:
+        import playwright.sync_api  # noqa: F401
+    except ImportError:
+        fail("--web needs playwright: pip install playwright")
+    if not CHROMIUM.exists():
+        fail(f"--web needs Debian's Chromium at {CHROMIUM}: apt-get install chromium")
+
+
 def drawn_fraction(png: Path) -> float:
     """Share of pixels brighter than the viewer's dark background: more means more loaded."""
     from PIL import Image  # matplotlib's dependency; only this script needs it
@@ -121,6 +131,8 @@ def save_at_window_size(png: Path, out: Path, size: str) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if args.web:
+        check_web()
     tool = Path(os.environ.get("SCREENSHOT_RRD", DEFAULT_TOOL))
     if not tool.exists():
         fail(f"no screenshot tool at {tool} (set SCREENSHOT_RRD)")
