@@ -25,6 +25,7 @@ from agents.mpc.kernels import (
 from agents.mpc.polish import polish_batch
 from agents.mpc.problem import StepProblem, finish_step, neighbourhood
 from agents.mpc.solver import Exchange, StepTiming, shifted_plan
+from agents.mpc.streams import draw_uniform, store_stream_states, stream_states
 from world.model.scenario import CcpsoConfig, Scenario
 from world.model.steps import StepResult
 
@@ -179,8 +180,9 @@ class CcpsoSearch:
         self.swarm = init_swarm(problem, uniform, self.opening if self.config.warm_start else None)
         self.nbr_plans = exchange(0, self.opening)
         self.history = np.full((len(rngs), self.config.generations), np.nan)
-        # R1, R2 of (9b), drawn per generation
+        # R1, R2 of (9b), drawn per generation in compiled code from the robots' streams
         self.pair = np.empty((len(rngs), 2, particles, steps, 2))
+        self.streams = stream_states(rngs)
         self.kernel_search = kernel_search(problem, self.config)
         # (generations run, (plan, ok)) of the answer polished at the last early stop
         self.stop_answer: tuple[int, tuple[np.ndarray, np.ndarray]] | None = None
@@ -206,30 +208,33 @@ class CcpsoSearch:
         near_stop(n) (real time) has the polish start as the stop it foresees comes within
         polish_generations, or as many generations as the swarm has run, if fewer
         (docs/decisions.md, "The polish before a real-time stop")."""
-        swarm, rngs, pair = self.swarm, self.rngs, self.pair
+        swarm, pair, streams = self.swarm, self.pair, self.streams
         config = self.config
         near_stop = getattr(stop_early, "near_stop", None)
-        for generation in range(swarm.generation + 1, self.config.generations + 1):
-            if stop_early is not None and generation > 1 and stop_early(generation):
-                if self.config.polish_generations > 0:
-                    self.stop_answer = (swarm.generation, self.polished_copy())
-                break
-            if len(rngs) == 1:  # a fresh array is drawn faster than into `out`, same bits
-                pair = rngs[0].random(self.pair.shape)
-            else:
-                for row, rng in enumerate(rngs):
-                    rng.random(out=pair[row])
-            run_generation(
-                self.problem, swarm, self.nbr_plans, self.config, pair, self.kernel_search
-            )
-            if config.polish_generations > 0 and not self.polishing:
-                self.polishing = generation > config.generations - config.polish_generations or (
-                    near_stop is not None and near_stop(min(config.polish_generations, generation))
+        try:
+            for generation in range(swarm.generation + 1, self.config.generations + 1):
+                if stop_early is not None and generation > 1 and stop_early(generation):
+                    if self.config.polish_generations > 0:
+                        self.stop_answer = (swarm.generation, self.polished_copy())
+                    break
+                draw_uniform(streams, pair)
+                run_generation(
+                    self.problem, swarm, self.nbr_plans, self.config, pair, self.kernel_search
                 )
-            if self.polishing:
-                self.polish()
-            self.history[:, generation - 1] = swarm.global_cost
-            self.nbr_plans = self.exchange(generation, swarm.global_best)
+                if config.polish_generations > 0 and not self.polishing:
+                    self.polishing = (
+                        generation > config.generations - config.polish_generations
+                        or (
+                            near_stop is not None
+                            and near_stop(min(config.polish_generations, generation))
+                        )
+                    )
+                if self.polishing:
+                    self.polish()
+                self.history[:, generation - 1] = swarm.global_cost
+                self.nbr_plans = self.exchange(generation, swarm.global_best)
+        finally:
+            store_stream_states(self.rngs, streams)
 
     def polished_copy(self) -> tuple[np.ndarray, np.ndarray]:
         """The global bests polished once, the swarm left as it is: (plans (B, N, 2), ok (B,))."""

@@ -69,7 +69,7 @@ def _rollout(ca, state, plan, dt):
 
 
 def _robot_cost(ca, x, y, th, plan, desired_x, desired_y, nbr_th, nbr_w, ref_th, mu, q, r, dt):
-    """J_j (5) and e_jy(t_k + T) from symbolic rollouts, the arithmetic of kernels._cost_one."""
+    """J_j (5) and e_jy(t_k + T) from symbolic rollouts, the arithmetic of kernels._cost."""
     steps = plan.shape[0]
     gain = mu + sum(nbr_w)
     total = 0

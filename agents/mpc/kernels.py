@@ -14,128 +14,171 @@ import math
 from typing import NamedTuple
 
 import numpy as np
-from numba import njit
+from llvmlite import ir
+from numba import njit, types
+from numba.extending import intrinsic
 
 _TWO_PI = 2.0 * math.pi
 _INV_TWO_PI = 1.0 / _TWO_PI
 
 
+@intrinsic
+def _ceil(typingctx, value):
+    """ceil of a float64 as a float64: LLVM's ceil, one rounding instruction. math.ceil returns
+    an int, a round trip through an integer register that cost a third of the cost's time."""
+    sig = types.float64(types.float64)
+
+    def codegen(context, builder, signature, args):
+        return builder.call(builder.module.declare_intrinsic("llvm.ceil", [ir.DoubleType()]), args)
+
+    return sig, codegen
+
+
 @njit(cache=True, inline="always")
 def wrap_scalar(angle: float) -> float:
     """Wrap to (-pi, pi] (a multiply, not a divide: this runs 30 times per plan)."""
-    return angle - _TWO_PI * math.ceil((angle - math.pi) * _INV_TWO_PI)
+    return angle - _TWO_PI * _ceil((angle - math.pi) * _INV_TWO_PI)
 
 
-@njit(cache=True)
-def rollout_plan(state, plan, dt, x, y, theta, cos_theta, sin_theta):
-    """Euler rollout of one plan (N, 2) into x, y, theta, cos theta, sin theta (N + 1,)."""
-    steps = plan.shape[0]
-    x[0] = state[0]
-    y[0] = state[1]
-    theta[0] = state[2]
-    for m in range(steps):
-        cos_theta[m] = math.cos(theta[m])
-        sin_theta[m] = math.sin(theta[m])
-        theta[m + 1] = theta[m] + plan[m, 1] * dt
-        x[m + 1] = x[m] + plan[m, 0] * dt * cos_theta[m]
-        y[m + 1] = y[m] + plan[m, 0] * dt * sin_theta[m]
-    cos_theta[steps] = math.cos(theta[steps])
-    sin_theta[steps] = math.sin(theta[steps])
+# Turns |omega dt| up to this (rad) rotate the heading's cos and sin by the turn's Taylor series
+# (below an ulp there); larger ones take cos and sin of the heading itself.
+TURN_SERIES_LIMIT = 0.5
 
 
-@njit(cache=True)
-def _rollout_from(state, cos0, sin0, plan, dt, x, y, theta, cos_theta, sin_theta):
-    """rollout_plan's numbers, given cos and sin of state[2] (the same for every particle of a
-    step), with the running values in registers: the same operations in the same order."""
-    steps = plan.shape[0]
-    x_m, y_m, theta_m, c, s = state[0], state[1], state[2], cos0, sin0
-    x[0] = x_m
-    y[0] = y_m
-    theta[0] = theta_m
-    cos_theta[0] = c
-    sin_theta[0] = s
-    for m in range(steps):
-        v = plan[m, 0]
-        theta_m = theta_m + plan[m, 1] * dt
-        x_m = x_m + v * dt * c
-        y_m = y_m + v * dt * s
-        c = math.cos(theta_m)
-        s = math.sin(theta_m)
-        theta[m + 1] = theta_m
-        x[m + 1] = x_m
-        y[m + 1] = y_m
-        cos_theta[m + 1] = c
-        sin_theta[m + 1] = s
+@njit(cache=True, inline="always")
+def turned(theta_next, cos_theta, sin_theta, turn):
+    """cos and sin of theta_next = theta + turn, given those of theta.
 
-
-@njit(cache=True)
-def _rollout_tail(plan, dt, x, y, theta, cos_theta, sin_theta, first):
-    """Redo a rollout after plan[first, 1] changed: theta from first + 1 on, x, y from first + 2.
-
-    The same operations as rollout_plan, so the numbers are those of a rollout from scratch.
-    """
-    steps = plan.shape[0]
-    for m in range(first, steps):
-        theta[m + 1] = theta[m] + plan[m, 1] * dt
-        cos_theta[m + 1] = math.cos(theta[m + 1])
-        sin_theta[m + 1] = math.sin(theta[m + 1])
-        if m + 1 < steps:
-            x[m + 2] = x[m + 1] + plan[m + 1, 0] * dt * cos_theta[m + 1]
-            y[m + 2] = y[m + 1] + plan[m + 1, 0] * dt * sin_theta[m + 1]
-
-
-@njit(cache=True)
-def _scratch(steps):
-    return np.empty((5, steps + 1))
-
-
-@njit(cache=True)
-def _repair_one(plan, target, dt, omega_max, at_target_m, x, y, cos_theta, sin_theta):
-    """Repair plan (N, 2) in place, given its rollout; returns (ok, stages)."""
-    return _repair_turned(
-        plan,
-        target,
-        dt,
-        omega_max,
-        at_target_m,
-        x,
-        y,
-        cos_theta,
-        sin_theta,
-        math.cos(omega_max * dt),
-        math.sin(omega_max * dt),
+    A small turn rotates (cos, sin) by e^{i turn}, from the series of cos and sin to the
+    x^16 and x^15 terms (the first left out is below 1e-19 for |turn| <= 0.5): a handful of
+    multiply-adds that do not wait for each other, where libm's sincos costs several times
+    more on the rollout's critical path. Deterministic either way."""
+    if abs(turn) > TURN_SERIES_LIMIT:
+        return math.cos(theta_next), math.sin(theta_next)
+    z = turn * turn
+    # Horner from the highest term: cos to z^8 (x^16), sin to z^7 (x^15)
+    cos_turn = 1.0 / 20922789888000.0
+    cos_turn = -1.0 / 87178291200.0 + z * cos_turn
+    cos_turn = 1.0 / 479001600.0 + z * cos_turn
+    cos_turn = -1.0 / 3628800.0 + z * cos_turn
+    cos_turn = 1.0 / 40320.0 + z * cos_turn
+    cos_turn = -1.0 / 720.0 + z * cos_turn
+    cos_turn = 1.0 / 24.0 + z * cos_turn
+    cos_turn = -1.0 / 2.0 + z * cos_turn
+    cos_turn = 1.0 + z * cos_turn
+    sin_turn = -1.0 / 1307674368000.0
+    sin_turn = 1.0 / 6227020800.0 + z * sin_turn
+    sin_turn = -1.0 / 39916800.0 + z * sin_turn
+    sin_turn = 1.0 / 362880.0 + z * sin_turn
+    sin_turn = -1.0 / 5040.0 + z * sin_turn
+    sin_turn = 1.0 / 120.0 + z * sin_turn
+    sin_turn = -1.0 / 6.0 + z * sin_turn
+    sin_turn = turn + turn * z * sin_turn
+    return (
+        cos_theta * cos_turn - sin_theta * sin_turn,
+        sin_theta * cos_turn + cos_theta * sin_turn,
     )
 
 
-@njit(cache=True)
-def _repair_turned(
-    plan, target, dt, omega_max, at_target_m, x, y, cos_theta, sin_theta, cos_sat, sin_sat
-):
-    """_repair_one with cos and sin of omega_max dt given (once per generation, not per plan).
+# Rows of a rollout trace (5, N + 1): what a plan's Euler rollout leaves for the repair and the
+# cost. The helpers below take whole arrays and the indices of the plan they work on, never a
+# slice: each slice is a new array view with its reference count raised and dropped, which cost
+# more than the maths of a generation's loops (docs/decisions.md, "Kernels index, never slice").
+X, Y, THETA, COS, SIN = 0, 1, 2, 3, 4
+
+
+@njit(cache=True, inline="always")
+def _roll(x0, y0, theta0, cos0, sin0, plans, b, p, dt, traces):
+    """Euler rollout of plans[b, p] (N, 2) from (x0, y0, theta0) with cos0, sin0 of theta0
+    into traces[b, p] (5, N + 1); plans (B, P, N, 2), traces (B, P, 5, N + 1)."""
+    steps = plans.shape[2]
+    x_m, y_m, theta_m, c, s = x0, y0, theta0, cos0, sin0
+    traces[b, p, X, 0] = x_m
+    traces[b, p, Y, 0] = y_m
+    traces[b, p, THETA, 0] = theta_m
+    traces[b, p, COS, 0] = c
+    traces[b, p, SIN, 0] = s
+    for m in range(steps):
+        v = plans[b, p, m, 0]
+        turn = plans[b, p, m, 1] * dt
+        theta_m = theta_m + turn
+        x_m = x_m + v * dt * c
+        y_m = y_m + v * dt * s
+        c, s = turned(theta_m, c, s, turn)
+        traces[b, p, X, m + 1] = x_m
+        traces[b, p, Y, m + 1] = y_m
+        traces[b, p, THETA, m + 1] = theta_m
+        traces[b, p, COS, m + 1] = c
+        traces[b, p, SIN, m + 1] = s
+
+
+@njit(cache=True, inline="always")
+def _roll_tail(plans, b, p, dt, traces, first):
+    """Redo traces[b, p] after plans[b, p, first, 1] changed: theta from first + 1 on, x, y
+    from first + 2. The same operations as _roll, so the numbers of a rollout from scratch."""
+    steps = plans.shape[2]
+    for m in range(first, steps):
+        turn = plans[b, p, m, 1] * dt
+        theta_next = traces[b, p, THETA, m] + turn
+        traces[b, p, THETA, m + 1] = theta_next
+        c, s = turned(theta_next, traces[b, p, COS, m], traces[b, p, SIN, m], turn)
+        traces[b, p, COS, m + 1] = c
+        traces[b, p, SIN, m + 1] = s
+        if m + 1 < steps:
+            v_dt = plans[b, p, m + 1, 0] * dt
+            traces[b, p, X, m + 2] = traces[b, p, X, m + 1] + v_dt * c
+            traces[b, p, Y, m + 2] = traces[b, p, Y, m + 1] + v_dt * s
+
+
+@njit(cache=True, inline="always")
+def rollout_plan(state, plan, dt, trace):
+    """Euler rollout of one plan (N, 2) from state (3,) into trace (5, N + 1): rows X, Y, THETA,
+    COS, SIN (plan and trace C-contiguous)."""
+    steps = plan.shape[0]
+    _roll(
+        state[0],
+        state[1],
+        state[2],
+        math.cos(state[2]),
+        math.sin(state[2]),
+        plan.reshape((1, 1, steps, 2)),
+        0,
+        0,
+        dt,
+        trace.reshape((1, 1, 5, steps + 1)),
+    )
+
+
+@njit(cache=True, inline="always")
+def _repair(plans, b, p, target_x, target_y, dt, omega_max, at_target_m, traces, cos_sat, sin_sat):
+    """Repair plans[b, p] in place given its rollout traces[b, p]; cos_sat, sin_sat: of
+    omega_max dt. Returns (ok, stages).
 
     See repair_plans_numpy for the geometry. Angles are handled as unit vectors: the turn to a
     root is one atan2 of (cross, dot) with the current heading, and the tail turns by products
     with cos/sin the rollout already has. Only omega_{N - stages} .. omega_{N-1} change.
     """
-    steps = plan.shape[0]
-    end_x = x[steps]
-    end_y = y[steps]
-    if math.hypot(target[0] - end_x, target[1] - end_y) <= at_target_m:
+    steps = plans.shape[2]
+    end_x = traces[b, p, X, steps]
+    end_y = traces[b, p, Y, steps]
+    if math.hypot(target_x - end_x, target_y - end_y) <= at_target_m:
         return True, 0
     cos_tail = 1.0  # cos and sin of S = sum_{n >= m} omega_n dt
     sin_tail = 0.0
     for m in range(steps, 0, -1):
+        cos_m, sin_m = traces[b, p, COS, m], traces[b, p, SIN, m]
+        x_m, y_m = traces[b, p, X, m], traces[b, p, Y, m]
         # current terminal heading theta_m + S, as a unit vector
-        h_x = cos_theta[m] * cos_tail - sin_theta[m] * sin_tail
-        h_y = sin_theta[m] * cos_tail + cos_theta[m] * sin_tail
-        c_x = target[0] - x[m]
-        c_y = target[1] - y[m]
+        h_x = cos_m * cos_tail - sin_m * sin_tail
+        h_y = sin_m * cos_tail + cos_m * sin_tail
+        c_x = target_x - x_m
+        c_y = target_y - y_m
         dist = math.sqrt(c_x * c_x + c_y * c_y)
-        d_x = end_x - x[m]
-        d_y = end_y - y[m]
+        d_x = end_x - x_m
+        d_y = end_y - y_m
         tail_re = d_x * h_x + d_y * h_y  # D1 cos(beta - S)
         tail_im = d_y * h_x - d_x * h_y  # D1 sin(beta - S)
-        omega_old = plan[m - 1, 1]
+        omega_old = plans[b, p, m - 1, 1]
         ratio = tail_im / dist if dist > 0.0 else math.inf
         has_root = False
         turn = 0.0
@@ -162,29 +205,47 @@ def _repair_turned(
         if has_root:
             needed = omega_old + turn / dt
             if abs(needed) <= omega_max:
-                plan[m - 1, 1] = needed
+                plans[b, p, m - 1, 1] = needed
                 return True, steps - m + 1
             wish = needed
         else:
-            t_x = target[0] - end_x
-            t_y = target[1] - end_y
+            t_x = target_x - end_x
+            t_y = target_y - end_y
             wish = omega_old + math.atan2(h_x * t_y - h_y * t_x, h_x * t_x + h_y * t_y) / dt
         sign = 1.0 if wish >= 0.0 else -1.0
         saturated = sign * omega_max
         # The tail turns about X_m by (saturated - omega_old) dt: e^{i sat dt} e^{-i omega_old dt},
         # with e^{i omega_old dt} = e^{i theta_m} e^{-i theta_{m-1}} from the rollout.
-        old_c = cos_theta[m] * cos_theta[m - 1] + sin_theta[m] * sin_theta[m - 1]
-        old_s = sin_theta[m] * cos_theta[m - 1] - cos_theta[m] * sin_theta[m - 1]
+        cos_before, sin_before = traces[b, p, COS, m - 1], traces[b, p, SIN, m - 1]
+        old_c = cos_m * cos_before + sin_m * sin_before
+        old_s = sin_m * cos_before - cos_m * sin_before
         rot_c = cos_sat * old_c + sign * sin_sat * old_s
         rot_s = sign * sin_sat * old_c - cos_sat * old_s
-        end_x = x[m] + d_x * rot_c - d_y * rot_s
-        end_y = y[m] + d_x * rot_s + d_y * rot_c
-        plan[m - 1, 1] = saturated
+        end_x = x_m + d_x * rot_c - d_y * rot_s
+        end_y = y_m + d_x * rot_s + d_y * rot_c
+        plans[b, p, m - 1, 1] = saturated
         cos_tail, sin_tail = (
             cos_tail * cos_sat - sign * sin_tail * sin_sat,
             sin_tail * cos_sat + sign * cos_tail * sin_sat,
         )
     return False, steps
+
+
+@njit(cache=True, inline="always")
+def _roll_repaired(x0, y0, theta0, cos0, sin0, plans, b, p, target_x, target_y, fixed, traces):
+    """Roll plans[b, p] out into traces[b, p]; with repair on, repair it towards the target
+    and redo the rollout's tail it changed. Returns ok (False with repair off).
+    fixed: (repair, at_target_m, dt, omega_max, cos and sin of omega_max dt)."""
+    repair, at_target_m, dt, omega_max, cos_sat, sin_sat = fixed
+    _roll(x0, y0, theta0, cos0, sin0, plans, b, p, dt, traces)
+    if not repair:
+        return False
+    good, touched = _repair(
+        plans, b, p, target_x, target_y, dt, omega_max, at_target_m, traces, cos_sat, sin_sat
+    )
+    if touched > 0:
+        _roll_tail(plans, b, p, dt, traces, plans.shape[2] - touched)
+    return good
 
 
 @njit(cache=True)
@@ -194,55 +255,52 @@ def repair_batch(states, plans, targets, dt, omega_max, at_target_m, ok, stages)
     Writes ok (B, P) bool and stages (B, P) int.
     """
     batch, particles, steps = plans.shape[0], plans.shape[1], plans.shape[2]
-    work = _scratch(steps)
-    x, y, theta, cos_theta, sin_theta = work[0], work[1], work[2], work[3], work[4]
+    traces = np.empty((batch, particles, 5, steps + 1))
+    rollout_batch(states, plans, dt, traces)
+    cos_sat, sin_sat = math.cos(omega_max * dt), math.sin(omega_max * dt)
     for b in range(batch):
         for p in range(particles):
-            rollout_plan(states[b], plans[b, p], dt, x, y, theta, cos_theta, sin_theta)
-            good, touched = _repair_one(
-                plans[b, p], targets[b], dt, omega_max, at_target_m, x, y, cos_theta, sin_theta
+            good, touched = _repair(
+                plans,
+                b,
+                p,
+                targets[b, 0],
+                targets[b, 1],
+                dt,
+                omega_max,
+                at_target_m,
+                traces,
+                cos_sat,
+                sin_sat,
             )
             ok[b, p] = good
             stages[b, p] = touched
 
 
-@njit(cache=True)
-def _cost_one(
-    plan,
-    x,
-    y,
-    theta,
-    cos_theta,
-    sin_theta,
-    b,
-    desired,
-    nbr_theta,
-    nbr_weight,
-    ref_theta,
-    mu,
-    gain,
-    q,
-    r,
-    dt,
-):
-    """J_j (5) of one plan of batch row b, given its rollout; the sum over m runs left to right."""
-    steps = plan.shape[0]
+@njit(cache=True, inline="always")
+def _cost(plans, b, p, traces, row, terms):
+    """J_j (5) of plans[b, p] given its rollout traces[b, p], against problem row `row` of
+    terms (desired, nbr_theta, nbr_weight, ref_theta, mu, gain, q, r, dt); the sum over m runs
+    left to right."""
+    desired, nbr_theta, nbr_weight, ref_theta, mu, gain, q, r, dt = terms
+    steps = plans.shape[2]
     width = nbr_theta.shape[1]
     total = 0.0
     e_x = e_y = e_theta = 0.0
     for m in range(1, steps + 1):
-        z_x = gain[b] * (desired[b, m, 0] - x[m])
-        z_y = gain[b] * (desired[b, m, 1] - y[m])
-        e_theta = mu[b] * wrap_scalar(ref_theta[b, m] - theta[m])
+        theta = traces[b, p, THETA, m]
+        z_x = gain[row] * (desired[row, m, 0] - traces[b, p, X, m])
+        z_y = gain[row] * (desired[row, m, 1] - traces[b, p, Y, m])
+        e_theta = mu[row] * wrap_scalar(ref_theta[row, m] - theta)
         for k in range(width):
-            e_theta = e_theta + nbr_weight[b, k] * wrap_scalar(nbr_theta[b, k, m] - theta[m])
-        c = cos_theta[m]
-        s = sin_theta[m]
+            e_theta = e_theta + nbr_weight[row, k] * wrap_scalar(nbr_theta[row, k, m] - theta)
+        c = traces[b, p, COS, m]
+        s = traces[b, p, SIN, m]
         e_x = c * z_x + s * z_y
         e_y = -s * z_x + c * z_y
         running = q[0] * (e_x * e_x) + q[1] * (e_y * e_y) + q[2] * (e_theta * e_theta)
-        v = plan[m - 1, 0]
-        w = plan[m - 1, 1]
+        v = plans[b, p, m - 1, 0]
+        w = plans[b, p, m - 1, 1]
         running = running + r[0] * (v * v) + r[1] * (w * w)
         total += running
     return total * dt + 0.5 * (e_x * e_x + e_y * e_y + e_theta * e_theta)
@@ -257,17 +315,32 @@ def cost_batch(states, plans, desired, nbr_theta, nbr_weight, ref_theta, mu, gai
     q (3,), r (2,) diagonals of Q and R.
     """
     batch, particles, steps = plans.shape[0], plans.shape[1], plans.shape[2]
-    work = _scratch(steps)
-    x, y, theta, cos_theta, sin_theta = work[0], work[1], work[2], work[3], work[4]
+    traces = np.empty((batch, particles, 5, steps + 1))
     terms = (desired, nbr_theta, nbr_weight, ref_theta, mu, gain, q, r, dt)
+    rollout_batch(states, plans, dt, traces)
     for b in range(batch):
         for p in range(particles):
-            plan = plans[b, p]
-            rollout_plan(states[b], plan, dt, x, y, theta, cos_theta, sin_theta)
-            out[b, p] = _cost_one(plan, x, y, theta, cos_theta, sin_theta, b, *terms)
+            out[b, p] = _cost(plans, b, p, traces, b, terms)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
+def _copy_best(source, b, p, target, t_b, t_p):
+    """target[t_b, t_p] = source[b, p] for (B, P, ...) arrays of the same trailing shape,
+    element by element (a slice assignment would make two views)."""
+    rows, cols = source.shape[2], source.shape[3]
+    for i in range(rows):
+        for j in range(cols):
+            target[t_b, t_p, i, j] = source[b, p, i, j]
+
+
+@njit(cache=True, inline="always")
+def _copy_row(source, target, b):
+    """target[b] = source[b] for (B, K, N, 2) arrays, element by element."""
+    for k in range(source.shape[1]):
+        _copy_best(source, b, k, target, b, k)
+
+
+@njit(cache=True, inline="always")
 def pso_move(swarm, cost, ok, random_pair, inertia, search):
     """Algorithm 1's best updates, then (9): personal bests, the global best, velocity, position.
 
@@ -292,13 +365,15 @@ def pso_move(swarm, cost, ok, random_pair, inertia, search):
     ) = swarm
     _, _, c1, c2, lower, upper, reach = search
     batch, particles, steps = position.shape[0], position.shape[1], position.shape[2]
+    global_plans = global_best.reshape((batch, 1, steps, 2))
+    global_traces = global_rollout.reshape((batch, 1, 5, steps + 1))
     for b in range(batch):
         for p in range(particles):
             if cost[b, p] < best_cost[b, p]:
                 best_cost[b, p] = cost[b, p]
                 best_ok[b, p] = ok[b, p]
-                best_position[b, p] = position[b, p]
-                best_rollout[b, p] = rollout[b, p]
+                _copy_best(position, b, p, best_position, b, p)
+                _copy_best(rollout, b, p, best_rollout, b, p)
         leader = 0
         for p in range(1, particles):
             if best_cost[b, p] < best_cost[b, leader]:
@@ -306,8 +381,8 @@ def pso_move(swarm, cost, ok, random_pair, inertia, search):
         if best_cost[b, leader] < global_cost[b]:
             global_cost[b] = best_cost[b, leader]
             global_ok[b] = best_ok[b, leader]
-            global_best[b] = best_position[b, leader]
-            global_rollout[b] = best_rollout[b, leader]
+            _copy_best(best_position, b, leader, global_plans, b, 0)
+            _copy_best(best_rollout, b, leader, global_traces, b, 0)
         for p in range(particles):
             for m in range(steps):
                 for d in range(2):
@@ -327,9 +402,10 @@ def rollout_batch(states, plans, dt, out):
     """Rollouts of plans (B, P, N, 2) from states (B, 3) into out (B, P, 5, N + 1): x, y,
     theta, cos theta, sin theta, as rollout_plan writes them."""
     for b in range(plans.shape[0]):
+        x0, y0, theta0 = states[b, 0], states[b, 1], states[b, 2]
+        cos0, sin0 = math.cos(theta0), math.sin(theta0)
         for p in range(plans.shape[1]):
-            work = out[b, p]
-            rollout_plan(states[b], plans[b, p], dt, work[0], work[1], work[2], work[3], work[4])
+            _roll(x0, y0, theta0, cos0, sin0, plans, b, p, dt, out)
 
 
 @njit(cache=True)
@@ -342,19 +418,18 @@ def neighbourhood_batch(
     ref_xy (B, N + 1, 2); mu (B,); own_offset (B, N + 1, 2); writes desired (B, N + 1, 2) and
     nbr_theta (B, K, N + 1). Neighbours are summed in slot order.
     """
-    work = _scratch(nbr_plans.shape[2])
+    traces = np.empty((*nbr_plans.shape[:2], 5, nbr_plans.shape[2] + 1))
     terms = (nbr_state, nbr_weight, nbr_offset, ref_xy, mu, own_offset, dt)
     for b in range(nbr_plans.shape[0]):
-        _neighbourhood_row(b, nbr_plans, terms, desired, nbr_theta, work)
+        _neighbourhood_row(b, nbr_plans, terms, desired, nbr_theta, traces)
 
 
-@njit(cache=True)
-def _neighbourhood_row(b, nbr_plans, terms, desired, nbr_theta, work):
+@njit(cache=True, inline="always")
+def _neighbourhood_row(b, nbr_plans, terms, desired, nbr_theta, traces):
     """Row b of neighbourhood_batch; terms: (nbr_state, nbr_weight, nbr_offset, ref_xy, mu,
-    own_offset, dt); work: (5, N + 1) scratch."""
+    own_offset, dt); traces: (B, K, 5, N + 1) scratch for the neighbours' rollouts."""
     nbr_state, nbr_weight, nbr_offset, ref_xy, mu, own_offset, dt = terms
     width, steps = nbr_plans.shape[1], nbr_plans.shape[2]
-    x, y, theta, cos_theta, sin_theta = work[0], work[1], work[2], work[3], work[4]
     gain = mu[b]
     for k in range(width):
         gain += nbr_weight[b, k]
@@ -362,26 +437,29 @@ def _neighbourhood_row(b, nbr_plans, terms, desired, nbr_theta, work):
         desired[b, m, 0] = mu[b] * ref_xy[b, m, 0]
         desired[b, m, 1] = mu[b] * ref_xy[b, m, 1]
     for k in range(width):
-        rollout_plan(nbr_state[b, k], nbr_plans[b, k], dt, x, y, theta, cos_theta, sin_theta)
+        theta0 = nbr_state[b, k, 2]
+        x0, y0 = nbr_state[b, k, 0], nbr_state[b, k, 1]
+        _roll(x0, y0, theta0, math.cos(theta0), math.sin(theta0), nbr_plans, b, k, dt, traces)
         w = nbr_weight[b, k]
         for m in range(steps + 1):
-            nbr_theta[b, k, m] = theta[m]
-            desired[b, m, 0] += w * (x[m] - nbr_offset[b, k, m, 0])
-            desired[b, m, 1] += w * (y[m] - nbr_offset[b, k, m, 1])
+            nbr_theta[b, k, m] = traces[b, k, THETA, m]
+            desired[b, m, 0] += w * (traces[b, k, X, m] - nbr_offset[b, k, m, 0])
+            desired[b, m, 1] += w * (traces[b, k, Y, m] - nbr_offset[b, k, m, 1])
     for m in range(steps + 1):
         desired[b, m, 0] = desired[b, m, 0] / gain + own_offset[b, m, 0]
         desired[b, m, 1] = desired[b, m, 1] / gain + own_offset[b, m, 1]
 
 
-@njit(cache=True)
-def _same_bits(a, b):
-    """a and b (same shape, C-contiguous) hold the same bits: equal, no NaN, zeros of the same
-    sign (-0.0 == 0.0, yet they are different inputs)."""
-    flat_a, flat_b = a.ravel(), b.ravel()
-    for i in range(flat_a.size):
-        u, v = flat_a[i], flat_b[i]
-        if u != v or (u == 0.0 and math.copysign(1.0, u) != math.copysign(1.0, v)):
-            return False
+@njit(cache=True, inline="always")
+def _same_row_bits(a, b_a, b, b_b):
+    """a[b_a] and b[b_b] ((B, K, N, 2) arrays) hold the same bits: equal, no NaN, zeros of the
+    same sign (-0.0 == 0.0, yet they are different inputs)."""
+    for k in range(a.shape[1]):
+        for m in range(a.shape[2]):
+            for d in range(a.shape[3]):
+                u, v = a[b_a, k, m, d], b[b_b, k, m, d]
+                if u != v or (u == 0.0 and math.copysign(1.0, u) != math.copysign(1.0, v)):
+                    return False
     return True
 
 
@@ -442,7 +520,8 @@ class KernelWork(NamedTuple):
     once per step, not per generation).
 
     desired (B, N + 1, 2), nbr_theta (B, K, N + 1): the neighbourhood of nbr_plans (B, K, N, 2),
-    the neighbours' plans of the last call; cost (B, P); ok (B, P) bool; scratch (5, N + 1);
+    the neighbours' plans of the last call; cost (B, P); ok (B, P) bool; scratch
+    (B, K, 5, N + 1) the neighbours' rollouts;
     fresh (B,) bool: the bests' costs are those against that neighbourhood (the last call
     re-costed them), so re-costing them against the same plans would give the same bits.
     """
@@ -465,7 +544,7 @@ def kernel_work(batch: int, particles: int, width: int, steps: int) -> tuple:
             np.zeros((batch, width, steps, 2)),
             np.zeros((batch, particles)),
             np.zeros((batch, particles), dtype=np.bool_),
-            np.zeros((5, steps + 1)),
+            np.zeros((batch, width, 5, steps + 1)),
             np.zeros(batch, dtype=np.bool_),
         )
     )
@@ -502,7 +581,6 @@ def generation_batch(problem, search, swarm, nbr_plans, random_pair, inertia, re
         dt,
         omega_max,
     ) = problem
-    repair, at_target_m = search[0], search[1]
     (
         position,
         _velocity,
@@ -520,62 +598,32 @@ def generation_batch(problem, search, swarm, nbr_plans, random_pair, inertia, re
     batch, particles, steps = position.shape[0], position.shape[1], position.shape[2]
     near = (nbr_state, nbr_weight, nbr_offset, ref_xy, mu, own_offset, dt)
     terms = (desired, nbr_theta, nbr_weight, ref_theta, mu, gain, q, r, dt)
-    cos_sat = math.cos(omega_max * dt)
-    sin_sat = math.sin(omega_max * dt)
+    fixed = (
+        search[0],
+        search[1],
+        dt,
+        omega_max,
+        math.cos(omega_max * dt),
+        math.sin(omega_max * dt),
+    )
+    global_plans = global_best.reshape((batch, 1, steps, 2))
+    global_traces = global_rollout.reshape((batch, 1, 5, steps + 1))
     for b in range(batch):
-        same = reevaluate and fresh[b] and _same_bits(nbr_plans[b], last_nbr[b])
+        same = reevaluate and fresh[b] and _same_row_bits(nbr_plans, b, last_nbr, b)
         if not same:
             _neighbourhood_row(b, nbr_plans, near, desired, nbr_theta, scratch)
-            last_nbr[b] = nbr_plans[b]
-        target = desired[b, steps]
-        cos0 = math.cos(states[b, 2])
-        sin0 = math.sin(states[b, 2])
+            _copy_row(nbr_plans, last_nbr, b)
+        target_x, target_y = desired[b, steps, 0], desired[b, steps, 1]
+        x0, y0, theta0 = states[b, 0], states[b, 1], states[b, 2]
+        cos0, sin0 = math.cos(theta0), math.sin(theta0)
         for p in range(particles):
-            plan = position[b, p]
-            work_p = rollout[b, p]
-            x, y, theta, cos_theta, sin_theta = (
-                work_p[0],
-                work_p[1],
-                work_p[2],
-                work_p[3],
-                work_p[4],
+            ok[b, p] = _roll_repaired(
+                x0, y0, theta0, cos0, sin0, position, b, p, target_x, target_y, fixed, rollout
             )
-            _rollout_from(states[b], cos0, sin0, plan, dt, x, y, theta, cos_theta, sin_theta)
-            ok[b, p] = False
-            if repair:
-                good, touched = _repair_turned(
-                    plan,
-                    target,
-                    dt,
-                    omega_max,
-                    at_target_m,
-                    x,
-                    y,
-                    cos_theta,
-                    sin_theta,
-                    cos_sat,
-                    sin_sat,
-                )
-                ok[b, p] = good
-                if touched > 0:
-                    _rollout_tail(plan, dt, x, y, theta, cos_theta, sin_theta, steps - touched)
-            cost[b, p] = _cost_one(plan, x, y, theta, cos_theta, sin_theta, b, *terms)
+            cost[b, p] = _cost(position, b, p, rollout, b, terms)
         if reevaluate and not same:
             for p in range(particles):
-                work_p = best_rollout[b, p]
-                best_cost[b, p] = _cost_one(
-                    best_position[b, p],
-                    work_p[0],
-                    work_p[1],
-                    work_p[2],
-                    work_p[3],
-                    work_p[4],
-                    b,
-                    *terms,
-                )
-            work_p = global_rollout[b]
-            global_cost[b] = _cost_one(
-                global_best[b], work_p[0], work_p[1], work_p[2], work_p[3], work_p[4], b, *terms
-            )
+                best_cost[b, p] = _cost(best_position, b, p, best_rollout, b, terms)
+            global_cost[b] = _cost(global_plans, b, 0, global_traces, b, terms)
         fresh[b] = reevaluate
     pso_move(swarm, cost, ok, random_pair, inertia, search)

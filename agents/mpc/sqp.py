@@ -268,12 +268,9 @@ def cost_and_gradients(
     agents.kernels.cost_batch; the angle wrap is differentiated as the identity (a.e.).
     """
     steps = plan.shape[0]
-    x = np.empty(steps + 1)
-    y = np.empty(steps + 1)
-    theta = np.empty(steps + 1)
-    cos_theta = np.empty(steps + 1)
-    sin_theta = np.empty(steps + 1)
-    rollout_plan(state, plan, dt, x, y, theta, cos_theta, sin_theta)
+    trace = np.empty((5, steps + 1))
+    rollout_plan(state, plan, dt, trace)
+    x, y, theta, cos_theta, sin_theta = trace[0], trace[1], trace[2], trace[3], trace[4]
     # Partials of J in x_m, y_m, theta_m (m = 1..N), chained through the rollout afterwards.
     g_x = np.zeros(steps + 1)
     g_y = np.zeros(steps + 1)
