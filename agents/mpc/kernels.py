@@ -82,8 +82,8 @@ def turned(theta_next, cos_theta, sin_theta, turn):
 
 # Rows of a rollout trace (5, N + 1): what a plan's Euler rollout leaves for the repair and the
 # cost. The helpers below take whole arrays and the indices of the plan they work on, never a
-# slice: each slice is a new array view with its reference count raised and dropped, which cost
-# more than the maths of a generation's loops (docs/decisions.md, "Kernels index, never slice").
+# slice, and the per-plan ones are inlined: a slice's view and a call's arguments cost more than
+# the maths (docs/decisions.md, "Kernels index, never slice, and inline the per-plan helpers").
 X, Y, THETA, COS, SIN = 0, 1, 2, 3, 4
 
 
@@ -367,6 +367,17 @@ def pso_move(swarm, cost, ok, random_pair, inertia, search):
     batch, particles, steps = position.shape[0], position.shape[1], position.shape[2]
     global_plans = global_best.reshape((batch, 1, steps, 2))
     global_traces = global_rollout.reshape((batch, 1, 5, steps + 1))
+    # The move runs over each plan's 2N inputs as one contiguous row, with the box and clamp
+    # laid out per input: a loop the compiler can vectorise, the same operations per element.
+    width = 2 * steps
+    flat_position = position.reshape((batch, particles, width))
+    flat_velocity = velocity.reshape((batch, particles, width))
+    flat_best = best_position.reshape((batch, particles, width))
+    flat_random = random_pair.reshape((batch, 2, particles, width))
+    flat_global = global_best.reshape((batch, width))
+    lower_of, upper_of, reach_of = np.empty(width), np.empty(width), np.empty(width)
+    for i in range(width):
+        lower_of[i], upper_of[i], reach_of[i] = lower[i % 2], upper[i % 2], reach[i % 2]
     for b in range(batch):
         for p in range(particles):
             if cost[b, p] < best_cost[b, p]:
@@ -384,17 +395,16 @@ def pso_move(swarm, cost, ok, random_pair, inertia, search):
             _copy_best(best_position, b, leader, global_plans, b, 0)
             _copy_best(best_rollout, b, leader, global_traces, b, 0)
         for p in range(particles):
-            for m in range(steps):
-                for d in range(2):
-                    here = position[b, p, m, d]
-                    v = (
-                        inertia * velocity[b, p, m, d]
-                        + c1 * random_pair[b, 0, p, m, d] * (best_position[b, p, m, d] - here)
-                        + c2 * random_pair[b, 1, p, m, d] * (global_best[b, m, d] - here)
-                    )
-                    v = min(max(v, -reach[d]), reach[d])
-                    velocity[b, p, m, d] = v
-                    position[b, p, m, d] = min(max(here + v, lower[d]), upper[d])
+            for i in range(width):  # i = 2 m + d over the plan's inputs, in memory order
+                here = flat_position[b, p, i]
+                v = (
+                    inertia * flat_velocity[b, p, i]
+                    + c1 * flat_random[b, 0, p, i] * (flat_best[b, p, i] - here)
+                    + c2 * flat_random[b, 1, p, i] * (flat_global[b, i] - here)
+                )
+                v = min(max(v, -reach_of[i]), reach_of[i])
+                flat_velocity[b, p, i] = v
+                flat_position[b, p, i] = min(max(here + v, lower_of[i]), upper_of[i])
 
 
 @njit(cache=True)
