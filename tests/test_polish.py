@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -182,26 +184,18 @@ def test_a_stop_foreseen_starts_the_polish_before_it() -> None:
     assert np.all(foreseen.swarm.global_ok)
 
 
-@pytest.mark.parametrize("polish_generations", [0, 10])
-def test_an_agents_warm_up_hides_scipys_blas_only_when_nothing_needs_it(
-    polish_generations: int, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    """The polish's kernel solves with LAPACK: with the probe blocked a cold numba cache
-    cannot compile it (a fresh checkout's first run failed so)."""
-    import sys
-
-    from agents.runtime import agent
-
-    probe = "scipy.linalg.cython_blas"
-    monkeypatch.delitem(sys.modules, probe, raising=False)
-    seen: list[bool] = []
-    monkeypatch.setattr(
-        agent, "solve_step", lambda *args: seen.append(sys.modules.get(probe, 0) is None)
+def test_an_agents_warm_up_runs_the_polish_without_scipys_linear_algebra() -> None:
+    """No kernel calls BLAS or LAPACK, so an agent hides SciPy's linear algebra from numba's
+    probe while it loads them, polish included (a fresh interpreter: this one has SciPy)."""
+    code = (
+        "import sys\n"
+        "from agents.runtime.agent import warm_up\n"
+        "from world.model.scenario_file import default_scenario\n"
+        "assert default_scenario(5).ccpso.polish_generations > 0\n"
+        "warm_up(default_scenario(5), 0)\n"
+        "print(sorted(m for m in sys.modules if m.startswith('scipy.linalg')))\n"
     )
-    scenario = default_scenario(5)
-    scenario = dataclasses.replace(
-        scenario, ccpso=dataclasses.replace(scenario.ccpso, polish_generations=polish_generations)
+    done = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=300, check=True
     )
-    agent.warm_up(scenario, 0)
-    assert seen == [polish_generations == 0]
-    assert probe not in sys.modules or sys.modules[probe] is not None
+    assert done.stdout.strip() == "[]"

@@ -430,12 +430,12 @@ def warm_up(scenario: Scenario, robot: int) -> None:
         return np.zeros((1, width, horizon, 2))
 
     rng = [np.random.default_rng(0)]
-    # Loading the kernels makes numba probe for a BLAS by importing scipy.linalg (0.18 CPU-s
-    # and 12 MiB of every agent, an OpenBLAS thread). The swarm's kernels call none, so then
-    # the probe is told there is none; the polish solves with LAPACK and needs it
-    # (docs/decisions.md, "Agents start without SciPy's linear algebra").
+    # Loading the kernels makes numba probe for a BLAS by importing scipy.linalg (0.16 CPU-s
+    # and 12 MiB of every agent, an OpenBLAS thread). No kernel calls BLAS or LAPACK, so the
+    # probe is told there is none (docs/decisions.md, "Agents start without SciPy's linear
+    # algebra").
     probe = "scipy.linalg.cython_blas"
-    blocked = probe not in sys.modules and short.ccpso.polish_generations == 0
+    blocked = probe not in sys.modules
     if blocked:
         sys.modules[probe] = None  # type: ignore[assignment]
     try:
