@@ -38,6 +38,7 @@ from world.runtime.members import (
     WORLD,
     robot_member,
 )
+from world.runtime.memory import Footprint, describe_footprints, read_footprint
 from world.runtime.session import Presence, StopFlag
 from world.runtime.spawn import child_environment, run_folder
 from world.runtime.telemetry import decode_telemetry
@@ -295,6 +296,7 @@ class Supervisor:
         self.lost: dict[str, str] = {}  # agents that died during the run, and how
         self.restarts = 0
         self.ready_at: float | None = None
+        self.agent_memory: list[Footprint] = []  # each agent's, when all were ready
         self.events: queue.SimpleQueue[tuple[str, object, object]] = queue.SimpleQueue()
         self.presence = Presence(keys)
         self.robots = set(range(scenario.robot_count))
@@ -380,9 +382,20 @@ class Supervisor:
             self.presence.update(str(a), bool(b))
             if self.ready_at is None and self.presence.world and self.robots <= self.presence.ready:
                 self.ready_at = time.perf_counter()
+                self.agent_memory = self._agent_memory()
         else:
             with contextlib.suppress(WireError):
                 self.progress.update(decode_telemetry(a, limits=self.limits).k + 1)  # type: ignore[arg-type]
+
+    def _agent_memory(self) -> list[Footprint]:
+        """Each live agent's memory now (none where /proc cannot say)."""
+        found = []
+        for name, proc in self.children.procs.items():
+            if name.startswith("agent "):
+                footprint = read_footprint(proc.pid)
+                if footprint is not None:
+                    found.append(footprint)
+        return found
 
     def _after_the_end(self, end: float, out: Path, mode: str) -> int:
         children = self.children
@@ -418,6 +431,7 @@ class Supervisor:
                 mode=mode,
                 startup_s=ready_at - self.start,
                 restarts=self.restarts,
+                memory=describe_footprints(self.agent_memory),
             )
         )
         for description in self.lost.values():  # the run completed without these controllers

@@ -31,11 +31,14 @@ def summary(
     mode: str = "lockstep",
     startup_s: float | None = None,
     restarts: int = 0,
+    memory: str | None = None,
 ) -> str:
     """The summary's lines for a run of `mode` ("lockstep", "realtime" or "inproc")."""
     lines = _core_lines(scenario, record, wall_s)
     if startup_s is not None:
         lines.append(f"startup       {startup_s:.2f} s until every process was ready")
+    if memory is not None:
+        lines.append(f"memory        {memory}, when every process was ready")
     if mode == "realtime":
         lines += realtime_lines(record)
     else:

@@ -44,6 +44,9 @@ def test_three_robots_over_zenoh_equal_inprocess(
     code, stdout, stderr = processes.run_launcher("--scenario", str(toml), "--out", str(out))
     assert code == 0, stderr
     assert "run id" in stdout and "E_T" in stdout
+    assert re.search(
+        r"memory +\d+ MiB resident, \d+ MiB proportional per agent \(medians of 3\)", stdout
+    )
     assert_same_record(RunRecord.load(out), run_inprocess(load_scenario(toml)))
 
 
