@@ -199,3 +199,25 @@ def test_an_agents_warm_up_runs_the_polish_without_scipys_linear_algebra() -> No
         [sys.executable, "-c", code], capture_output=True, text=True, timeout=300, check=True
     )
     assert done.stdout.strip() == "[]"
+
+
+@pytest.mark.parametrize("optimizer", ["ccpso", "sqp"])
+def test_only_a_ccpso_agents_warm_up_hides_scipys_blas(
+    optimizer: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """SLSQP imports SciPy's linear algebra itself: its agents must find it."""
+    from agents.runtime import agent
+
+    probe = "scipy.linalg.cython_blas"
+    monkeypatch.delitem(sys.modules, probe, raising=False)
+    seen: list[bool] = []
+    monkeypatch.setattr(
+        agent, "solve_step", lambda *args: seen.append(sys.modules.get(probe, 0) is None)
+    )
+    scenario = default_scenario(5)
+    scenario = dataclasses.replace(
+        scenario, mpc=dataclasses.replace(scenario.mpc, optimizer=optimizer)
+    )
+    agent.warm_up(scenario, 0)
+    assert seen == [optimizer == "ccpso"]
+    assert probe not in sys.modules or sys.modules[probe] is not None

@@ -431,11 +431,11 @@ def warm_up(scenario: Scenario, robot: int) -> None:
 
     rng = [np.random.default_rng(0)]
     # Loading the kernels makes numba probe for a BLAS by importing scipy.linalg (0.16 CPU-s
-    # and 12 MiB of every agent, an OpenBLAS thread). No kernel calls BLAS or LAPACK, so the
-    # probe is told there is none (docs/decisions.md, "Agents start without SciPy's linear
-    # algebra").
+    # and 12 MiB of every agent, an OpenBLAS thread). No kernel calls BLAS or LAPACK, so a
+    # CCPSO agent's probe is told there is none; SLSQP needs SciPy's linear algebra itself
+    # (docs/decisions.md, "Agents start without SciPy's linear algebra").
     probe = "scipy.linalg.cython_blas"
-    blocked = probe not in sys.modules
+    blocked = probe not in sys.modules and short.mpc.optimizer == "ccpso"
     if blocked:
         sys.modules[probe] = None  # type: ignore[assignment]
     try:
