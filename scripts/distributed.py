@@ -60,15 +60,49 @@ VIZ_FLUSH_S = 20.0
 
 def compile_kernels(scenario: Scenario) -> None:
     """Compile the optimiser's numba kernels once, into their on-disk cache, before M agents
-    would each compile them at once (on a fresh checkout that is tens of CPU seconds each)."""
+    would each compile them at once (on a fresh checkout that is tens of CPU seconds each),
+    then load them here, so that the agents forked from this process share them. A compile
+    runs in a forked child: the compiler's heap would otherwise stay in this process and in
+    every agent forked from it (docs/decisions.md, "Agents forked from the launcher")."""
     from agents.runtime.agent import warm_up
 
     start = time.perf_counter()
+    if not _kernels_cached():
+        _warm_up_in_child(scenario)
     warm_up(scenario, 0)
     if time.perf_counter() - start > 2.0:
         print(
             f"compiled the kernels in {time.perf_counter() - start:.1f} s (once)", file=sys.stderr
         )
+
+
+def _kernels_cached() -> bool:
+    """Whether numba's on-disk cache holds the generation kernel of this source. A numba whose
+    cache looks otherwise counts as cached: the kernels then compile in this process."""
+    from agents.mpc.kernels import generation_batch
+
+    try:
+        return bool(generation_batch._cache._cache_file._load_index())
+    except (AttributeError, OSError):
+        return True
+
+
+def _warm_up_in_child(scenario: Scenario) -> None:
+    """Run an agent's warm-up (which compiles into the cache) in a forked child and wait for
+    it; should it fail, the warm-up here compiles and reports the error."""
+    from agents.runtime.agent import warm_up
+
+    sys.stdout.flush()
+    sys.stderr.flush()
+    pid = os.fork()
+    if pid == 0:
+        code = EXIT_FAILED
+        try:
+            warm_up(scenario, 0)
+            code = EXIT_OK
+        finally:
+            os._exit(code)
+    os.waitpid(pid, 0)
 
 
 class ForkedAgent:

@@ -50,6 +50,32 @@ def test_three_robots_over_zenoh_equal_inprocess(
     assert_same_record(RunRecord.load(out), run_inprocess(load_scenario(toml)))
 
 
+def test_a_cold_cache_is_compiled_in_a_child_then_loaded_by_the_launcher(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The agents fork from the launcher: a compile there would leave the compiler's heap in
+    each of them, so it runs in a forked child, and the launcher loads what it cached."""
+    from agents.runtime import agent
+    from scripts import distributed
+    from world.model.scenario_file import default_scenario
+
+    seen = tmp_path / "warm-ups"
+
+    def warm_up(scenario: Scenario, robot: int) -> None:
+        with seen.open("a") as out:
+            out.write(f"{os.getpid()}\n")
+
+    monkeypatch.setattr(agent, "warm_up", warm_up)
+    monkeypatch.setattr(distributed, "_kernels_cached", lambda: False)
+    distributed.compile_kernels(default_scenario(3))
+    child, launcher = seen.read_text().split()
+    assert int(launcher) == os.getpid() and int(child) != os.getpid()
+    monkeypatch.setattr(distributed, "_kernels_cached", lambda: True)
+    seen.unlink()
+    distributed.compile_kernels(default_scenario(3))
+    assert seen.read_text().split() == [str(os.getpid())]
+
+
 @pytest.mark.slow
 def test_paper_scenario_first_10_s_over_zenoh_equals_inprocess(
     tmp_path: Path, processes: Processes
