@@ -24,8 +24,8 @@ _INV_TWO_PI = 1.0 / _TWO_PI
 
 @intrinsic
 def _ceil(typingctx, value):
-    """ceil of a float64 as a float64: LLVM's ceil, one rounding instruction. math.ceil returns
-    an int, a round trip through an integer register that cost a third of the cost's time."""
+    """ceil of a float64 as a float64: LLVM's ceil, one rounding instruction, where math.ceil
+    returns an int and so goes through an integer register and back (docs/decisions.md)."""
     sig = types.float64(types.float64)
 
     def codegen(context, builder, signature, args):
@@ -43,6 +43,19 @@ def wrap_scalar(angle: float) -> float:
 # Turns |omega dt| up to this (rad) rotate the heading's cos and sin by the turn's Taylor series
 # (below an ulp there); larger ones take cos and sin of the heading itself.
 TURN_SERIES_LIMIT = 0.5
+# The series in z = turn^2, highest term first for Horner's rule: cos to z^8 (x^16), the
+# coefficients (-1)^k / (2k)!; sin / turn - 1 to z^7 (x^15), (-1)^k / (2k + 1)! from k = 1.
+_COS_SERIES = tuple((-1) ** k / math.factorial(2 * k) for k in range(8, -1, -1))
+_SIN_SERIES = tuple((-1) ** k / math.factorial(2 * k + 1) for k in range(7, 0, -1))
+
+
+@njit(cache=True, inline="always")
+def _horner(z, coefficients):
+    """The polynomial in z with these coefficients, highest first, by Horner's rule."""
+    total = coefficients[0]
+    for i in range(1, len(coefficients)):
+        total = coefficients[i] + z * total
+    return total
 
 
 @njit(cache=True, inline="always")
@@ -56,24 +69,8 @@ def turned(theta_next, cos_theta, sin_theta, turn):
     if abs(turn) > TURN_SERIES_LIMIT:
         return math.cos(theta_next), math.sin(theta_next)
     z = turn * turn
-    # Horner from the highest term: cos to z^8 (x^16), sin to z^7 (x^15)
-    cos_turn = 1.0 / 20922789888000.0
-    cos_turn = -1.0 / 87178291200.0 + z * cos_turn
-    cos_turn = 1.0 / 479001600.0 + z * cos_turn
-    cos_turn = -1.0 / 3628800.0 + z * cos_turn
-    cos_turn = 1.0 / 40320.0 + z * cos_turn
-    cos_turn = -1.0 / 720.0 + z * cos_turn
-    cos_turn = 1.0 / 24.0 + z * cos_turn
-    cos_turn = -1.0 / 2.0 + z * cos_turn
-    cos_turn = 1.0 + z * cos_turn
-    sin_turn = -1.0 / 1307674368000.0
-    sin_turn = 1.0 / 6227020800.0 + z * sin_turn
-    sin_turn = -1.0 / 39916800.0 + z * sin_turn
-    sin_turn = 1.0 / 362880.0 + z * sin_turn
-    sin_turn = -1.0 / 5040.0 + z * sin_turn
-    sin_turn = 1.0 / 120.0 + z * sin_turn
-    sin_turn = -1.0 / 6.0 + z * sin_turn
-    sin_turn = turn + turn * z * sin_turn
+    cos_turn = _horner(z, _COS_SERIES)
+    sin_turn = turn + turn * z * _horner(z, _SIN_SERIES)
     return (
         cos_theta * cos_turn - sin_theta * sin_turn,
         sin_theta * cos_turn + cos_theta * sin_turn,
