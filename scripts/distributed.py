@@ -52,8 +52,9 @@ MAX_RESTARTS = 10
 # Startup: imports, loading the compiled kernels and a warm-up step, per agent.
 STARTUP_TIMEOUT_S = 60.0
 STARTUP_PER_ROBOT_S = 3.0
-# Before step 0 the world waits at most this long for the Rerun logger to subscribe.
-VIZ_WAIT_S = 15.0
+# Before step 0 the world waits at most this long for the launcher to see every robot ready,
+# and as long for the Rerun logger to subscribe.
+OBSERVER_WAIT_S = 15.0
 # After the run the logger gets this long to flush its sinks (it exits on its own).
 VIZ_FLUSH_S = 20.0
 
@@ -248,7 +249,8 @@ def run_distributed(
             children.start("router", "world.router", network.router_argv(), quiet=True)
         world = [*common, "--scenario", str(scenario_file), "--out", str(out), *network.world]
         world += network.member_argv(WORLD)
-        world += [*(world_options or []), *(["--wait-viz", f"{VIZ_WAIT_S:g}"] if recording else [])]
+        world += [*(world_options or []), "--wait-launcher", f"{OBSERVER_WAIT_S:g}"]
+        world += ["--wait-viz", f"{OBSERVER_WAIT_S:g}"] if recording else []
         children.start("world", "world", world, quiet=True)
         if recording:
             logger = _start_logger(viz, keys, network, scenario_file, children.env)
@@ -331,6 +333,8 @@ class Supervisor:
         self.restarts = 0
         self.ready_at: float | None = None
         self.agent_memory: list[Footprint] = []  # each agent's, when all were ready
+        self.session: zenoh.Session | None = None
+        self.token: zenoh.LivelinessToken | None = None  # declared once all are ready
         self.events: queue.SimpleQueue[tuple[str, object, object]] = queue.SimpleQueue()
         self.presence = Presence(keys)
         self.robots = set(range(scenario.robot_count))
@@ -339,6 +343,7 @@ class Supervisor:
 
     def watch(self, network: Network, out: Path, mode: str) -> int:
         with launcher_session(network, self.children, self.stop, self.deadline) as session:
+            self.session = session
             entities = self._subscribe(session) if session is not None else []
             try:
                 code = self._until_the_world_ends()
@@ -348,7 +353,7 @@ class Supervisor:
                     self.progress.close()
                     return _stopped(self.children, out, self.stop)
             finally:
-                for entity in entities:
+                for entity in [*entities, *([self.token] if self.token is not None else [])]:
                     entity.undeclare()
         end = time.perf_counter()
         self.progress.close()
@@ -417,6 +422,8 @@ class Supervisor:
             if self.ready_at is None and self.presence.world and self.robots <= self.presence.ready:
                 self.ready_at = time.perf_counter()
                 self.agent_memory = self._agent_memory()
+                if self.session is not None:  # the world holds step 0 until it sees this
+                    self.token = self.session.liveliness().declare_token(self.keys.alive_launcher())
         else:
             with contextlib.suppress(WireError):
                 self.progress.update(decode_telemetry(a, limits=self.limits).k + 1)  # type: ignore[arg-type]

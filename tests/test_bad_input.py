@@ -70,6 +70,16 @@ def test_the_world_refuses_a_folder_as_its_record_before_the_run(
     assert not list(tmp_path.iterdir()), "nothing written"
 
 
+def test_the_world_refuses_an_observer_wait_out_of_range(
+    processes: Processes, tmp_path: Path
+) -> None:
+    out = str(tmp_path / "run.npz")
+    line = one_error_line(
+        processes, "-m", "world", "--run-id", "r", "--out", out, "--wait-launcher", "-1"
+    )
+    assert "--wait-launcher: must be in [0, 600] seconds, got -1" in line
+
+
 def test_corrupt_and_inconsistent_records_are_named(tmp_path: Path) -> None:
     scenario = scenario_from_dict({"run": {"duration_s": 0.4}})
     from agents.inprocess import run_inprocess

@@ -82,7 +82,7 @@ def test_acl_is_default_deny_and_each_member_writes_only_its_own_keys() -> None:
         KEYS.telemetry(),
         KEYS.scenario(),
     ]
-    every_token = [KEYS.alive_world(), KEYS.alive_viz()] + [
+    every_token = [KEYS.alive_world(), KEYS.alive_viz(), KEYS.alive_launcher()] + [
         f(j) for j in range(ROBOTS) for f in (KEYS.alive_robot, KEYS.ready_robot)
     ]
 
@@ -107,7 +107,7 @@ def test_acl_is_default_deny_and_each_member_writes_only_its_own_keys() -> None:
         assert writes(reader) == set()
         assert _allowed(acl, reader, "egress", "put") == [KEYS.telemetry()]
         assert _allowed(acl, reader, "ingress", "reply") == []
-    assert tokens("viewer") == {KEYS.alive_viz()} and tokens("launcher") == set()
+    assert tokens("viewer") == {KEYS.alive_viz()} and tokens("launcher") == {KEYS.alive_launcher()}
     # without neighbour lists a robot may read every state and best, still write only its own
     loose = access.access_control(KEYS, ROBOTS)
     assert set(_allowed(loose, "robot-2", "egress", "put")) == {

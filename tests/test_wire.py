@@ -114,6 +114,8 @@ def test_keys_of_a_run_live_under_prefix_and_run_id() -> None:
     assert keys.parse_presence(keys.alive_world()) == ("alive", None)
     assert keys.parse_presence(keys.alive_robot(4)) == ("alive", 4)
     assert keys.parse_presence(keys.ready_robot(0)) == ("ready", 0)
+    assert keys.parse_presence(keys.alive_viz()) == ("viz", None)
+    assert keys.parse_presence(keys.alive_launcher()) == ("launcher", None)
     assert keys.parse_presence(KeySpace("run-2").alive_world()) is None
     assert keys.parse_presence(f"{root}/alive/robot/x") is None
 

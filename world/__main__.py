@@ -75,6 +75,14 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="SECONDS",
         help="before step 0, wait up to this long for the Rerun logger (default: no wait)",
     )
+    parser.add_argument(
+        "--wait-launcher",
+        type=float,
+        default=0.0,
+        metavar="SECONDS",
+        help="before step 0, wait up to this long for the launcher to have seen every robot "
+        "ready (default: no wait)",
+    )
     add_session_arguments(parser, listen_default=DEFAULT_ENDPOINT, peer_default=None)
     return parser
 
@@ -103,8 +111,9 @@ def main(argv: list[str] | None = None) -> int:
     log = setup_logging("world")
     scenario = read_scenario(args)
     check_out_file(args.out)
-    if not 0 <= args.wait_viz <= 600:
-        fail(f"--wait-viz: must be in [0, 600] seconds, got {args.wait_viz}")
+    for option, seconds in (("--wait-viz", args.wait_viz), ("--wait-launcher", args.wait_launcher)):
+        if not 0 <= seconds <= 600:
+            fail(f"{option}: must be in [0, 600] seconds, got {seconds}")
     try:
         check_startup_timeout(args.startup_timeout)
         options = run_options_from_args(args)
@@ -143,6 +152,7 @@ def main(argv: list[str] | None = None) -> int:
         stop=stop,
         options=options,
         wait_viz_s=args.wait_viz,
+        wait_launcher_s=args.wait_launcher,
         gone_grace_s=2 * args.lease + 1.0,  # the agents' grace for the world, the other way
         step_timeout_s=args.step_timeout,
     )

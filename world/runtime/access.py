@@ -124,8 +124,8 @@ def member_rules(
             _rule(f"{member}/read", INGRESS, [DECLARE_SUBSCRIBER], [keys.telemetry()]),
             _rule(f"{member}/receive", EGRESS, [PUT], [keys.telemetry()]),
         ]
-        if role == VIEWER:
-            rules.append(_rule(f"{member}/token", INGRESS, [LIVELINESS_TOKEN], [keys.alive_viz()]))
+        token = keys.alive_viz() if role == VIEWER else keys.alive_launcher()
+        rules.append(_rule(f"{member}/token", INGRESS, [LIVELINESS_TOKEN], [token]))
         return rules
     return []  # the router's own session publishes nothing
 

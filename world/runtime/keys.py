@@ -85,6 +85,11 @@ class KeySpace:
         """The Rerun logger's token: it holds the telemetry subscription (see viz/)."""
         return f"{self.root}/alive/viz"
 
+    def alive_launcher(self) -> str:
+        """The launcher's token: declared once it has seen the world and every robot ready, so
+        that a world told to wait for it starts step 0 with the launcher watching."""
+        return f"{self.root}/alive/launcher"
+
     def ready_robot(self, robot: int) -> str:
         """Declared once the agent also sees its neighbours' alive tokens, i.e. they see its
         subscriptions: from then on nothing it publishes to them is lost."""
@@ -95,8 +100,8 @@ class KeySpace:
         return f"{self.root}/**"
 
     def parse_presence(self, key: str) -> tuple[str, int | None] | None:
-        """("alive", None) for the world, ("viz", None) for the Rerun logger, ("alive" | "ready", j)
-        for robot j, None otherwise."""
+        """("alive", None) for the world, ("viz", None) for the Rerun logger, ("launcher", None)
+        for the launcher, ("alive" | "ready", j) for robot j, None otherwise."""
         head = self.root + "/"
         if not key.startswith(head):
             return None
@@ -105,6 +110,8 @@ class KeySpace:
             return ("alive", None)
         if parts == ["alive", "viz"]:
             return ("viz", None)
+        if parts == ["alive", "launcher"]:
+            return ("launcher", None)
         robot = len(parts) == 3 and parts[0] in ("alive", "ready") and parts[1] == "robot"
         if robot and re.fullmatch(r"[0-9]{1,6}", parts[2]):
             return (parts[0], int(parts[2]))

@@ -20,6 +20,7 @@ from __future__ import annotations
 import json
 import logging
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -70,6 +71,7 @@ class World:
         *,
         options: RunOptions | None = None,
         wait_viz_s: float = 0.0,
+        wait_launcher_s: float = 0.0,
         gone_grace_s: float = 3.0,
         step_timeout_s: float = DEFAULT_STEP_TIMEOUT_S,
     ) -> None:
@@ -88,7 +90,7 @@ class World:
         self.gone_grace_s = gone_grace_s
         self.mode = self.options.mode
         lead_in_s = self.options.lead_in_s
-        self.wait_viz_s = wait_viz_s
+        self.wait_viz_s, self.wait_launcher_s = wait_viz_s, wait_launcher_s
         # realtime: step 0's states go out this long before its tick (None: one period)
         self.lead_in_s = scenario.run.dt_s if lead_in_s is None else lead_in_s
         self.scenario = scenario
@@ -242,13 +244,18 @@ class World:
                 missing = sorted(wanted - self.presence.ready)
                 raise RunFailedError(f"robots {missing} not ready after {timeout_s:g} s")
             self._handle(event, step=-1)  # no report is valid before its state is out
-        # A recording should start at step 0, but an observer never holds a run up for long.
-        viz_deadline = time.perf_counter() + self.wait_viz_s
-        while self.wait_viz_s > 0 and not self.presence.viz:
-            event = self.inbox.get(self.stop, viz_deadline)
+        # A recording and the launcher's watch should start at step 0, but an observer never
+        # holds a run up for long.
+        self._wait_for_observer("launcher", self.wait_launcher_s, lambda: self.presence.launcher)
+        self._wait_for_observer("Rerun logger", self.wait_viz_s, lambda: self.presence.viz)
+
+    def _wait_for_observer(self, name: str, wait_s: float, present: Callable[[], bool]) -> None:
+        deadline = time.perf_counter() + wait_s
+        while wait_s > 0 and not present():
+            event = self.inbox.get(self.stop, deadline)
             if event is None:
-                log.warning("no Rerun logger after %g s; running without", self.wait_viz_s)
-                break
+                log.warning("no %s after %g s; running without", name, wait_s)
+                return
             self._handle(event, step=-1)
 
     def _wait_for_a_robot(self, k: int) -> None:
@@ -422,13 +429,15 @@ def run_world(
     stop: StopFlag,
     options: RunOptions | None = None,
     wait_viz_s: float = 0.0,
+    wait_launcher_s: float = 0.0,
     gone_grace_s: float = 3.0,
     step_timeout_s: float = DEFAULT_STEP_TIMEOUT_S,
 ) -> int:
     """Run the world until the scenario ends or a signal; write the record; the exit code.
 
-    options: the run's options, served to the agents with the scenario; wait_viz_s: once the
-    robots are ready, wait up to this long for the Rerun logger's token.
+    options: the run's options, served to the agents with the scenario; wait_launcher_s and
+    wait_viz_s: once the robots are ready, wait up to this long for the launcher's and the
+    Rerun logger's tokens.
     """
     world = World(
         scenario,
@@ -436,6 +445,7 @@ def run_world(
         stop,
         options=options,
         wait_viz_s=wait_viz_s,
+        wait_launcher_s=wait_launcher_s,
         gone_grace_s=gone_grace_s,
         step_timeout_s=step_timeout_s,
     )

@@ -284,6 +284,7 @@ class Presence:
         self.keys = keys
         self.world = False
         self.viz = False  # the Rerun logger is subscribed to the telemetry
+        self.launcher = False  # the launcher has seen every process ready
         self.alive: set[int] = set()
         self.ready: set[int] = set()
 
@@ -295,6 +296,9 @@ class Presence:
         kind, robot = parsed
         if kind == "viz":
             self.viz = present
+            return None
+        if kind == "launcher":
+            self.launcher = present
             return None
         if robot is None:
             left = self.world and not present
