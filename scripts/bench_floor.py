@@ -69,10 +69,7 @@ def floor_member(
         watch = session.liveliness().declare_subscriber(
             keys.presence(), inbox.on_presence, history=True
         )
-        subscribers = [
-            session.declare_subscriber(keys.best(i), inbox.on_sample(("best", i)))
-            for i in neighbors
-        ]
+        subscribers = [inbox.channel(session, keys.best(i), ("best", i)) for i in neighbors]
         block = zenoh.CongestionControl.BLOCK
         publisher = session.declare_publisher(
             keys.best(robot), congestion_control=block, express=True
@@ -80,9 +77,9 @@ def floor_member(
         payload = encode_best(0, 0, robot, np.zeros((scenario.mpc.horizon_steps, 2)))
         counts = dict.fromkeys(neighbors, 0)
 
-        def wait(done: object) -> None:
+        def wait(done: object, awaiting: object = None) -> None:
             while not done():  # type: ignore[operator]
-                event = inbox.get(stop, deadline)
+                event = inbox.get(stop, deadline, awaiting() if callable(awaiting) else None)
                 if event is None:
                     raise RuntimeError(f"floor member {robot}: timed out")
                 if event[0] == "presence":
@@ -100,7 +97,10 @@ def floor_member(
         for number in range(rounds):
             start = time.perf_counter()
             publisher.put(payload)
-            wait(lambda n=number: all(counts[i] > n for i in neighbors))
+            wait(
+                lambda n=number: all(counts[i] > n for i in neighbors),
+                lambda n=number: next(("best", i) for i in neighbors if counts[i] <= n),
+            )
             times[number] = time.perf_counter() - start
         wall_s = time.perf_counter() - started
         # Done: stay until every member is, so that no best is lost in a closing session.
@@ -108,6 +108,7 @@ def floor_member(
         for token in tokens:
             token.undeclare()
         wait(lambda: not presence.alive)
+        inbox.close()
         for entity in (publisher, *subscribers, watch):
             entity.undeclare()
     finally:

@@ -197,6 +197,7 @@ def _run(
         if trace is not None:
             trace.save()
         best_pub.close()
+        inbox.close()
         if drops.bad:  # stale ones are expected: in realtime every step ends with some
             log.warning("%s", drops.summary())
         for entity in (ready, alive, best_pub.publisher, report_pub, *subscribers, watch):
@@ -242,14 +243,21 @@ def _declare(
     else; timed_bests: with the time each came, for a RoundTrace); declare its best and report
     publishers."""
     neighbors = scenario.neighbors[robot]
-    on_best = inbox.on_timed_sample if timed_bests else inbox.on_sample
     subscribers = [
         session.declare_subscriber(
             keys.state(j),
             (inbox.on_timed_sample if j == robot else inbox.on_sample)(("state", j)),
         )
         for j in (robot, *neighbors)
-    ] + [session.declare_subscriber(keys.best(i), on_best(("best", i))) for i in neighbors]
+    ]
+    if options.exact_rounds:
+        # Each round waits for these bests: the main thread takes them from Zenoh itself.
+        for i in neighbors:
+            subscribers.append(inbox.channel(session, keys.best(i), ("best", i), timed=timed_bests))
+    else:
+        on_best = inbox.on_timed_sample if timed_bests else inbox.on_sample
+        for i in neighbors:
+            subscribers.append(session.declare_subscriber(keys.best(i), on_best(("best", i))))
     block = zenoh.CongestionControl.BLOCK
     # Realtime rounds take bests up to max_lag generations old, so a best may wait for Zenoh's
     # 1 ms batching rather than wake the Zenoh thread for every put; lockstep rounds wait for

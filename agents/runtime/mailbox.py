@@ -11,6 +11,7 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
@@ -94,10 +95,12 @@ class Mailbox:
         get, handle = self.inbox.get, self.handle
         clock = time.perf_counter
 
-        def timed_get(stop: StopFlag, deadline: float | None = None) -> Event | None:
+        def timed_get(
+            stop: StopFlag, deadline: float | None = None, awaiting: Any = None
+        ) -> Event | None:
             start = clock()
             try:
-                return get(stop, deadline)
+                return get(stop, deadline, awaiting)
             finally:
                 trace.waited_s += clock() - start
 
@@ -127,9 +130,11 @@ class Mailbox:
         done: Callable[[], bool],
         until: float | None = None,
         waiting_for: Callable[[], str] | None = None,
+        awaiting: Callable[[], Any] | None = None,
     ) -> bool:
         """Handle events until done() (True) or `until` passes (False). Without `until`, at
-        most stall_alarm_s: then RunFailedError naming waiting_for()."""
+        most stall_alarm_s: then RunFailedError naming waiting_for(). awaiting(): the tag of
+        the inbox channel the next event that matters comes on (None: any)."""
         alarm = None
         if until is None:
             alarm = time.perf_counter() + self.stall_alarm_s
@@ -143,7 +148,7 @@ class Mailbox:
             wake = until if alarm is None else alarm
             if self.world_gone_at is not None:
                 wake = min(wake, self.world_gone_at + self.options.world_grace_s + 0.01)
-            event = self.inbox.get(self.stop, wake)
+            event = self.inbox.get(self.stop, wake, awaiting() if awaiting is not None else None)
             if event is not None:
                 self.handle(event)
                 continue
@@ -232,6 +237,7 @@ class Mailbox:
                     lambda: all((number, i) in self.bests for i in self.participants()),
                     until,
                     lambda: self._missing(number),
+                    lambda: self._awaited(number),
                 )
                 plan_of, wanted = self._plan_of, number
             else:
@@ -249,6 +255,13 @@ class Mailbox:
             return out
 
         return exchange
+
+    def _awaited(self, number: int) -> tuple[str, int] | None:
+        """The tag of the first best of `number` a round still waits for."""
+        for i in self.participants():
+            if (number, i) not in self.bests:
+                return ("best", i)
+        return None
 
     def _missing(self, number: int) -> str:
         """The bests of `number` a round still waits for, and each one's newest: for the alarm."""

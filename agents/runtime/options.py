@@ -41,6 +41,12 @@ class AgentOptions:
     rejoin: bool = False
     refine: bool = True
 
+    @property
+    def exact_rounds(self) -> bool:
+        """Every round waits, with no time limit, for the neighbours' bests of its own number
+        (lockstep without a round budget)."""
+        return self.mode == "lockstep" and self.round_budget_s is None and self.max_lag is None
+
 
 def resolved(options: AgentOptions, scenario: Scenario) -> AgentOptions:
     """The options with their mode's defaults filled in: a round budget in realtime or with

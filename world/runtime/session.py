@@ -9,7 +9,9 @@ import logging
 import os
 import queue
 import re
+import secrets
 import signal
+import threading
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from typing import Any
@@ -225,56 +227,159 @@ def freeze_heap() -> None:
 Event = tuple[str, Any, Any]
 
 
+# A main thread blocked on a channel is woken this often (to check its stop flag and deadline).
+WAKE_TICK_S = 0.1
+# Bests a channel holds before Zenoh's receiving task waits for the main thread (a lockstep
+# neighbour is never more than a few ahead).
+CHANNEL_CAPACITY = 1024
+
+
+class _Channel:
+    """One subscription the main thread receives from itself: Zenoh's receiving task hands each
+    sample straight to it, with no Python callback thread in between."""
+
+    def __init__(
+        self, session: zenoh.Session, key: str, tag: Any, timed: bool, token: bytes
+    ) -> None:
+        self.session, self.key, self.tag, self.timed, self.token = session, key, tag, timed, token
+        self.subscriber = session.declare_subscriber(
+            key, zenoh.handlers.FifoChannel(CHANNEL_CAPACITY)
+        )
+
+    def wake(self) -> None:
+        """Unblock a recv on this channel: the token, put to this session's subscribers only."""
+        with contextlib.suppress(zenoh.ZError):  # the session is closing: nobody waits
+            self.session.put(self.key, self.token, allowed_destination=zenoh.Locality.SESSION_LOCAL)
+
+    def event(self, sample: zenoh.Sample) -> Event | None:
+        """The sample as an Inbox event; None for a wake-up."""
+        payload = sample.payload
+        if len(payload) == len(self.token) and payload.to_bytes() == self.token:
+            return None
+        if self.timed:
+            return ("timed", self.tag, (payload, time.perf_counter()))
+        return ("data", self.tag, payload)
+
+
 class Inbox:
-    """Everything a process receives, in arrival order.
+    """Everything a process receives.
 
     Zenoh callbacks only enqueue, so subscribers always drain and a reliable publisher never
-    blocks on this process; the main loop decodes and validates.
+    blocks on this process; the main loop decodes and validates. Subscriptions made with
+    `channel` skip the callback thread: the main thread receives from Zenoh itself, blocking on
+    the channel it waits for; anything queued meanwhile, and a ticker every WAKE_TICK_S, wake it
+    with a token only this session sees. Events of one subscription keep their order.
     """
 
     def __init__(self) -> None:
         self._queue: queue.SimpleQueue[Event] = queue.SimpleQueue()
+        self._channels: dict[Any, _Channel] = {}
+        self._blocked: _Channel | None = None  # the channel the main thread is blocked on
+        self._token = secrets.token_bytes(16)  # a wake-up: no other process can send it
+        self._closed = threading.Event()
+
+    def _enqueue(self, event: Event) -> None:
+        self._queue.put(event)
+        blocked = self._blocked  # read after the put: see get()
+        if blocked is not None:
+            blocked.wake()
 
     def on_sample(self, tag: Any) -> Callable[[zenoh.Sample], None]:
-        put = self._queue.put
+        enqueue = self._enqueue
 
-        def enqueue(sample: zenoh.Sample) -> None:
-            put(("data", tag, sample.payload))
+        def on_sample(sample: zenoh.Sample) -> None:
+            enqueue(("data", tag, sample.payload))
 
-        return enqueue
+        return on_sample
 
     def on_timed_sample(self, tag: Any) -> Callable[[zenoh.Sample], None]:
         """on_sample, with the time the sample came (a busy main loop may see it later)."""
-        put, now = self._queue.put, time.perf_counter
+        enqueue, now = self._enqueue, time.perf_counter
 
-        def enqueue(sample: zenoh.Sample) -> None:
-            put(("timed", tag, (sample.payload, now())))
+        def on_timed_sample(sample: zenoh.Sample) -> None:
+            enqueue(("timed", tag, (sample.payload, now())))
 
-        return enqueue
+        return on_timed_sample
 
     def on_presence(self, sample: zenoh.Sample) -> None:
-        self._queue.put(("presence", str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))
+        self._enqueue(("presence", str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))
 
-    def poll(self) -> Event | None:
-        """The next event if one is queued, else None (no wait)."""
-        try:
+    def channel(
+        self, session: zenoh.Session, key: str, tag: Any, *, timed: bool = False
+    ) -> zenoh.Subscriber:
+        """Subscribe to `key` through a channel (events tagged `tag`; timed: with the time the
+        main thread took each); the subscriber, for the caller to undeclare."""
+        channel = _Channel(session, key, tag, timed, self._token)
+        if not self._channels:
+            threading.Thread(target=self._tick, name="inbox-ticker", daemon=True).start()
+        self._channels[tag] = channel
+        return channel.subscriber
+
+    def _tick(self) -> None:
+        while not self._closed.wait(WAKE_TICK_S):
+            blocked = self._blocked
+            if blocked is not None:
+                blocked.wake()
+
+    def close(self) -> None:
+        """Stop the ticker (before the session closes)."""
+        self._closed.set()
+
+    def poll(self, first: _Channel | None = None) -> Event | None:
+        """The next event if one is queued, else None (no wait); first: the channel to look at
+        before the others."""
+        if not self._queue.empty():
             return self._queue.get_nowait()
-        except queue.Empty:
-            return None
+        if first is not None and (event := self._take(first)) is not None:
+            return event
+        for channel in self._channels.values():
+            if (event := self._take(channel)) is not None:
+                return event
+        return None
 
-    def get(self, stop: StopFlag, deadline: float | None = None) -> Event | None:
-        """The next event; None once `deadline` (perf_counter) passes. Raises StopRequestedError."""
+    @staticmethod
+    def _take(channel: _Channel) -> Event | None:
+        while (sample := channel.subscriber.try_recv()) is not None:
+            event = channel.event(sample)
+            if event is not None:
+                return event
+        return None
+
+    def get(
+        self, stop: StopFlag, deadline: float | None = None, awaiting: Any = None
+    ) -> Event | None:
+        """The next event; None once `deadline` (perf_counter) passes. Raises StopRequestedError.
+        awaiting: the tag of the channel the caller waits for, to block on (its deadline then
+        holds to within WAKE_TICK_S)."""
+        channel = self._channels.get(awaiting) if awaiting is not None else None
         while True:
             stop.check()
-            wait_s = 0.1
+            event = self.poll(channel)
+            if event is not None:
+                return event
+            wait_s = WAKE_TICK_S
             if deadline is not None:
                 wait_s = min(wait_s, deadline - time.perf_counter())
                 if wait_s <= 0:
                     return None
+            if channel is None:
+                try:
+                    return self._queue.get(timeout=wait_s)
+                except queue.Empty:
+                    continue
+            # Blocked first, then one more poll: an event queued before the flag was set is
+            # seen here, one queued after it wakes the channel.
+            self._blocked = channel
             try:
-                return self._queue.get(timeout=wait_s)
-            except queue.Empty:
-                continue
+                event = self.poll(channel)
+                if event is not None:
+                    return event
+                sample = channel.subscriber.recv()
+            finally:
+                self._blocked = None
+            event = channel.event(sample)
+            if event is not None:
+                return event
 
 
 class Presence:
