@@ -26,6 +26,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -77,9 +78,9 @@ def floor_member(
         payload = encode_best(0, 0, robot, np.zeros((scenario.mpc.horizon_steps, 2)))
         counts = dict.fromkeys(neighbors, 0)
 
-        def wait(done: object, awaiting: object = None) -> None:
-            while not done():  # type: ignore[operator]
-                event = inbox.get(stop, deadline, awaiting() if callable(awaiting) else None)
+        def wait(done: Callable[[], bool], awaiting: Callable[[], object] | None = None) -> None:
+            while not done():
+                event = inbox.get(stop, deadline, awaiting() if awaiting is not None else None)
                 if event is None:
                     raise RuntimeError(f"floor member {robot}: timed out")
                 if event[0] == "presence":
