@@ -13,7 +13,8 @@ optimisation, no encoding, no decoding. Then the real lockstep run (`scripts.lau
 robots) with every agent tracing its rounds (`agents.runtime.trace`: clocks only, the record is
 the untraced one's), decomposed per agent: compute (between rounds), encode, put, decoding
 and checking bests, other events, blocked waiting, the rest; and each best's latency from its
-put to the callback in the receiving agent. Every figure is also given as a ratio to the floor
+put to its arrival in the receiving agent (its callback, or the main thread taking it from a
+channel). Every figure is also given as a ratio to the floor
 round. It measures only.
 """
 

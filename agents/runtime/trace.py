@@ -3,7 +3,7 @@
 Off unless the environment names a folder (`CCMPC_ROUND_TRACE`, set by `scripts.bench_floor`);
 then the agent writes `agent-J.npz` there when its run ends. It only reads clocks, so a traced
 run's record is the untraced one's. All times are `time.perf_counter()`, one clock for every
-process of the machine, so a best's put in one agent and its callback in another compare.
+process of the machine, so a best's put in one agent and its arrival in another compare.
 """
 
 from __future__ import annotations
@@ -28,7 +28,8 @@ ROUND_FIELDS = (
     "best_s",  # decoding, checking and filing bests
     "other_s",  # handling other events (states, presence)
 )
-# One row per best taken: step, number, sender, when its callback ran.
+# One row per best taken: step, number, sender, when it arrived (its callback ran, or the main
+# thread took it from a channel).
 RECEIPT_FIELDS = ("k", "number", "sender", "received")
 
 
