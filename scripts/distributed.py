@@ -334,7 +334,7 @@ class Supervisor:
         self.ready_at: float | None = None
         self.agent_memory: list[Footprint] = []  # each agent's, when all were ready
         self.session: zenoh.Session | None = None
-        self.token: zenoh.LivelinessToken | None = None  # declared once all are ready
+        self.entities: list = []  # what the session declared, undeclared before it closes
         self.events: queue.SimpleQueue[tuple[str, object, object]] = queue.SimpleQueue()
         self.presence = Presence(keys)
         self.robots = set(range(scenario.robot_count))
@@ -344,7 +344,7 @@ class Supervisor:
     def watch(self, network: Network, out: Path, mode: str) -> int:
         with launcher_session(network, self.children, self.stop, self.deadline) as session:
             self.session = session
-            entities = self._subscribe(session) if session is not None else []
+            self.entities = self._subscribe(session) if session is not None else []
             try:
                 code = self._until_the_world_ends()
                 if code == EXIT_STOPPED:
@@ -353,7 +353,7 @@ class Supervisor:
                     self.progress.close()
                     return _stopped(self.children, out, self.stop)
             finally:
-                for entity in [*entities, *([self.token] if self.token is not None else [])]:
+                for entity in self.entities:
                     entity.undeclare()
         end = time.perf_counter()
         self.progress.close()
@@ -423,7 +423,8 @@ class Supervisor:
                 self.ready_at = time.perf_counter()
                 self.agent_memory = self._agent_memory()
                 if self.session is not None:  # the world holds step 0 until it sees this
-                    self.token = self.session.liveliness().declare_token(self.keys.alive_launcher())
+                    token = self.session.liveliness().declare_token(self.keys.alive_launcher())
+                    self.entities.append(token)
         else:
             with contextlib.suppress(WireError):
                 self.progress.update(decode_telemetry(a, limits=self.limits).k + 1)  # type: ignore[arg-type]
