@@ -28,6 +28,7 @@ from mailboxes import (
 )
 from recordings import read_rrd, verify
 
+from agents.runtime.agent import round_lag
 from agents.runtime.mailbox import Mailbox
 from agents.runtime.options import AgentOptions, resolved
 from scripts.cli import find_child
@@ -35,7 +36,7 @@ from viz import recording as rec
 from world.model.convergence import THRESHOLD
 from world.model.record import RunRecord
 from world.model.scenario_file import default_scenario
-from world.runtime.options import DEFAULT_MAX_LAG
+from world.runtime.options import DEFAULT_MAX_LAG, POLISH_MAX_LAG
 from world.runtime.session import RunFailedError, freeze_heap
 from world.runtime.wire import encode_best, encode_state
 
@@ -300,7 +301,7 @@ def test_step_0_has_a_lead_in_before_its_tick(
 
 @pytest.mark.parametrize(("optimizer", "lag"), [("ccpso", DEFAULT_MAX_LAG), ("sqp", 0)])
 def test_realtime_sqp_waits_for_every_exchange_by_default(optimizer: str, lag: int) -> None:
-    """SQP's two exchanges are whole solves: with CCPSO's lag of 3 its rounds used the opening
+    """SQP's two exchanges are whole solves: with CCPSO's lag its rounds used the opening
     plans, and it cycled (E_T 2.90, not settled, against 2.70 and settled waiting)."""
     scenario = default_scenario(5)
     scenario = dataclasses.replace(
@@ -309,6 +310,23 @@ def test_realtime_sqp_waits_for_every_exchange_by_default(optimizer: str, lag: i
     assert resolved(AgentOptions(mode="realtime"), scenario).max_lag == lag
     assert resolved(AgentOptions(mode="realtime", max_lag=5), scenario).max_lag == 5
     assert resolved(AgentOptions(mode="lockstep"), scenario).max_lag is None
+
+
+def test_the_last_generations_take_the_strict_lag() -> None:
+    """The swarm's rounds may lag by max_lag; those of the last polish_generations of the L by
+    at most POLISH_MAX_LAG: the Jacobi rounds that settle the game need fresh bests."""
+    scenario = default_scenario(5)  # L = 100, polish in the last 10
+    lag = round_lag(scenario, resolved(AgentOptions(mode="realtime"), scenario))
+    assert lag is not None
+    assert [lag(n) for n in (1, 50, 90, 91, 100)] == [DEFAULT_MAX_LAG] * 3 + [POLISH_MAX_LAG] * 2
+    tight = round_lag(scenario, AgentOptions(mode="realtime", max_lag=1))
+    assert tight is not None and tight(20) == 1 and tight(95) == 1
+    unpolished = dataclasses.replace(
+        scenario, ccpso=dataclasses.replace(scenario.ccpso, polish_generations=0)
+    )
+    loose = round_lag(unpolished, AgentOptions(mode="realtime", max_lag=7))
+    assert loose is not None and loose(95) == 7
+    assert round_lag(scenario, resolved(AgentOptions(mode="lockstep"), scenario)) is None
 
 
 def test_a_realtime_round_uses_bests_within_the_lag_without_waiting() -> None:

@@ -356,7 +356,8 @@ def test_killing_the_viewer_mid_run_changes_nothing(tmp_path: Path) -> None:
     assert_same_record(record, plain)  # but for wall times: the fields that are not deterministic
     assert viz.dropped == 0 and viz.process.returncode == 0
     check_complete(out, scenario)
-    assert viz_s - waited_s < 2 * plain_s + 0.5, (viz_s, waited_s, plain_s)
+    # A blocking sink costs 5 s or more; 3 s leaves room for a loaded machine's noise.
+    assert viz_s - waited_s < 2 * plain_s + 3.0, (viz_s, waited_s, plain_s)
 
 
 def test_a_viewer_that_never_answers_does_not_hold_up_the_run(tmp_path: Path) -> None:

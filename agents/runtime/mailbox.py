@@ -214,12 +214,22 @@ class Mailbox:
             ]
         return self._participants
 
-    def exchange(self, publish: Callable[[int, np.ndarray], None]) -> Exchange:
-        """The controller's exchange for this robot alone (batch B = 1)."""
+    def exchange(
+        self,
+        publish: Callable[[int, np.ndarray], None],
+        lag: Callable[[int], int] | None = None,
+    ) -> Exchange:
+        """The controller's exchange for this robot alone (batch B = 1). lag(l): with a max_lag,
+        how far behind a neighbour's newest best may be in round l (default: max_lag)."""
         nbr_index, nbr_weight = self.nbr_index[self.robot], self.nbr_weight[self.robot]
         width = len(nbr_index)
         budget_s = self.options.round_budget_s
         max_lag = self.options.max_lag
+        if lag is None:
+
+            def lag(number: int) -> int:
+                return max_lag
+
         newest_number = self.step_newest_number
 
         def exchange(number: int, plans: np.ndarray) -> np.ndarray:
@@ -241,7 +251,7 @@ class Mailbox:
                 )
                 plan_of, wanted = self._plan_of, number
             else:
-                wanted = max(0, number - max_lag)
+                wanted = max(0, number - lag(number))
                 self.drain()
                 self.wait_for(
                     lambda: all(newest_number(i) >= wanted for i in self.participants()), until

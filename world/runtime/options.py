@@ -25,7 +25,11 @@ DEFAULT_ROUND_BUDGET_S = 0.01
 # Realtime: a round goes on without waiting while each neighbour's newest best of the step is
 # at most this many generations older than the round's (bounded staleness: exact rounds make
 # every agent sleep and wake once per generation; docs/decisions.md, "Real-time rounds").
-DEFAULT_MAX_LAG = 3
+DEFAULT_MAX_LAG = 12
+# ...and at most this many while the search polishes: the polish's rounds are the game's Jacobi
+# rounds, which settle only on fresh bests (docs/decisions.md, "A loose lag while the swarm
+# searches").
+POLISH_MAX_LAG = 3
 
 
 @dataclass(frozen=True)
@@ -38,7 +42,8 @@ class RunOptions:
     states go out (None: one period); round_budget_s: the longest a round waits for a
     neighbour's best (None: DEFAULT_ROUND_BUDGET_S in realtime or with faults, else while the
     neighbour is alive); max_lag: realtime, how many generations a neighbour's newest best may
-    lag before a round waits for it (None: DEFAULT_MAX_LAG); refine: realtime, agents go on
+    lag before a round waits for it (None: DEFAULT_MAX_LAG; while polishing at most
+    POLISH_MAX_LAG); refine: realtime, agents go on
     refining after their report until just before the tick.
     """
 
@@ -145,8 +150,9 @@ def add_run_option_arguments(parser: argparse.ArgumentParser | Any) -> None:
         type=int,
         metavar="GENERATIONS",
         help="realtime: a round waits only for a neighbour whose newest best of the step is "
-        f"more than this many generations behind (default: {DEFAULT_MAX_LAG} for CCPSO, 0 for "
-        "SQP and the exact responses, whose few exchanges are whole solves)",
+        f"more than this many generations behind, and while it polishes at most {POLISH_MAX_LAG} "
+        f"(default: {DEFAULT_MAX_LAG} for CCPSO, 0 for SQP and the exact responses, whose few "
+        "exchanges are whole solves)",
     )
     parser.add_argument(
         "--no-refine",
