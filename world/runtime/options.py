@@ -26,9 +26,9 @@ DEFAULT_ROUND_BUDGET_S = 0.01
 # at most this many generations older than the round's (bounded staleness: exact rounds make
 # every agent sleep and wake once per generation; docs/decisions.md, "Real-time rounds").
 DEFAULT_MAX_LAG = 12
-# ...and at most this many while the search polishes: the polish's rounds are the game's Jacobi
-# rounds, which settle only on fresh bests (docs/decisions.md, "A loose lag while the swarm
-# searches").
+# ...and at most this many in the last ccpso.polish_generations of the L: their polish is the
+# game's Jacobi rounds, which settle only on fresh bests (docs/decisions.md, "A loose lag while
+# the swarm searches").
 POLISH_MAX_LAG = 3
 
 
@@ -42,8 +42,8 @@ class RunOptions:
     states go out (None: one period); round_budget_s: the longest a round waits for a
     neighbour's best (None: DEFAULT_ROUND_BUDGET_S in realtime or with faults, else while the
     neighbour is alive); max_lag: realtime, how many generations a neighbour's newest best may
-    lag before a round waits for it (None: DEFAULT_MAX_LAG; while polishing at most
-    POLISH_MAX_LAG); refine: realtime, agents go on
+    lag before a round waits for it (None: DEFAULT_MAX_LAG; in the polished last generations
+    at most POLISH_MAX_LAG); refine: realtime, agents go on
     refining after their report until just before the tick.
     """
 
@@ -150,9 +150,9 @@ def add_run_option_arguments(parser: argparse.ArgumentParser | Any) -> None:
         type=int,
         metavar="GENERATIONS",
         help="realtime: a round waits only for a neighbour whose newest best of the step is "
-        f"more than this many generations behind, and while it polishes at most {POLISH_MAX_LAG} "
-        f"(default: {DEFAULT_MAX_LAG} for CCPSO, 0 for SQP and the exact responses, whose few "
-        "exchanges are whole solves)",
+        "more than this many generations behind, in the polished last ones at most "
+        f"{POLISH_MAX_LAG} (default: {DEFAULT_MAX_LAG} for CCPSO, 0 for SQP and the exact "
+        "responses, whose few exchanges are whole solves)",
     )
     parser.add_argument(
         "--no-refine",
