@@ -352,11 +352,10 @@ def round_lag(scenario: Scenario, options: AgentOptions) -> Callable[[int], int]
     if options.max_lag is None:
         return None
     loose, strict = options.max_lag, min(options.max_lag, POLISH_MAX_LAG)
-    ccpso = scenario.ccpso
-    polish_from = ccpso.generations - ccpso.polish_generations if ccpso.polish_generations else None
+    polished_after = scenario.ccpso.generations - scenario.ccpso.polish_generations
 
     def lag(number: int) -> int:
-        return strict if polish_from is not None and number > polish_from else loose
+        return strict if number > polished_after else loose
 
     return lag
 
