@@ -9,6 +9,7 @@ import numpy as np
 
 from agents.runtime.mailbox import Mailbox
 from agents.runtime.options import AgentOptions
+from world.model.scenario import Scenario
 from world.model.scenario_file import default_scenario
 from world.runtime.codec import DropCounter
 from world.runtime.keys import KeySpace, new_run_id
@@ -19,12 +20,13 @@ from world.runtime.wire import encode_best
 BUDGET_S = 0.3
 
 
-def robot_0_mailbox(options: AgentOptions) -> Mailbox:
-    """Robot 0's Mailbox of the paper's scenario on a run of its own, nothing received yet."""
+def robot_0_mailbox(options: AgentOptions, scenario: Scenario | None = None) -> Mailbox:
+    """Robot 0's Mailbox of `scenario` (default: the paper's) on a run of its own, nothing
+    received yet."""
     keys = KeySpace(new_run_id())
     return Mailbox(
         robot=0,
-        scenario=default_scenario(),
+        scenario=scenario or default_scenario(),
         keys=keys,
         inbox=Inbox(),
         presence=Presence(keys),

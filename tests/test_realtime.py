@@ -28,7 +28,6 @@ from mailboxes import (
 )
 from recordings import read_rrd, verify
 
-from agents.runtime.agent import round_lag
 from agents.runtime.mailbox import Mailbox
 from agents.runtime.options import AgentOptions, resolved
 from scripts.cli import find_child
@@ -315,18 +314,17 @@ def test_realtime_sqp_waits_for_every_exchange_by_default(optimizer: str, lag: i
 def test_the_last_generations_take_the_strict_lag() -> None:
     """The swarm's rounds may lag by max_lag; those of the last polish_generations of the L by
     at most POLISH_MAX_LAG: the Jacobi rounds that settle the game need fresh bests."""
-    scenario = default_scenario(5)  # L = 100, polish in the last 10
-    lag = round_lag(scenario, resolved(AgentOptions(mode="realtime"), scenario))
-    assert lag is not None
-    assert [lag(n) for n in (1, 50, 90, 91, 100)] == [DEFAULT_MAX_LAG] * 3 + [POLISH_MAX_LAG] * 2
-    tight = round_lag(scenario, AgentOptions(mode="realtime", max_lag=1))
-    assert tight is not None and tight(20) == 1 and tight(95) == 1
+    scenario = default_scenario()  # L = 100, polish in the last 10
+    mailbox = robot_0_mailbox(resolved(AgentOptions(mode="realtime"), scenario))
+    lags = [mailbox.round_lag(n) for n in (1, 50, 90, 91, 100)]
+    assert lags == [DEFAULT_MAX_LAG] * 3 + [POLISH_MAX_LAG] * 2
+    tight = robot_0_mailbox(AgentOptions(mode="realtime", max_lag=1))
+    assert tight.round_lag(20) == 1 and tight.round_lag(95) == 1
     unpolished = dataclasses.replace(
         scenario, ccpso=dataclasses.replace(scenario.ccpso, polish_generations=0)
     )
-    loose = round_lag(unpolished, AgentOptions(mode="realtime", max_lag=7))
-    assert loose is not None and loose(95) == 7
-    assert round_lag(scenario, resolved(AgentOptions(mode="lockstep"), scenario)) is None
+    loose = robot_0_mailbox(AgentOptions(mode="realtime", max_lag=7), unpolished)
+    assert loose.round_lag(95) == 7 and loose.round_lag(100) == 7
 
 
 def test_a_realtime_round_uses_bests_within_the_lag_without_waiting() -> None:

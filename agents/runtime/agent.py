@@ -44,7 +44,7 @@ from world.model.steps import StepReport, StepResult, report_from_result
 from world.runtime.cli import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_OK, EXIT_STOPPED
 from world.runtime.codec import DropCounter, WireError
 from world.runtime.keys import KeySpace
-from world.runtime.options import POLISH_MAX_LAG, RunOptions
+from world.runtime.options import RunOptions
 from world.runtime.served import ServedRun, decode_served_run
 from world.runtime.session import (
     Inbox,
@@ -336,7 +336,7 @@ def _search(
     if mailbox.trace is not None:
         publish, exchange = _traced_round(mailbox.trace, k, robot, best_pub, mailbox)
     else:
-        exchange = mailbox.exchange(publish, round_lag(scenario, mailbox.options))
+        exchange = mailbox.exchange(publish)
     stop_early = None
     if clock is not None:
         clock.begin(mailbox.deadline, tick=mailbox.deadline + mailbox.options.margin_s)
@@ -344,20 +344,6 @@ def _search(
     search = start_step(scenario, problem, previous, rngs, exchange, timing=timing)
     search.run(stop_early)  # one search, which may go on after the report
     return search, timing
-
-
-def round_lag(scenario: Scenario, options: AgentOptions) -> Callable[[int], int] | None:
-    """With a max_lag (real time): a round's lag, at most POLISH_MAX_LAG in the last
-    polish_generations of the L (docs/decisions.md, "A loose lag while the swarm searches")."""
-    if options.max_lag is None:
-        return None
-    loose, strict = options.max_lag, min(options.max_lag, POLISH_MAX_LAG)
-    polished_after = scenario.ccpso.generations - scenario.ccpso.polish_generations
-
-    def lag(number: int) -> int:
-        return strict if number > polished_after else loose
-
-    return lag
 
 
 def _traced_round(

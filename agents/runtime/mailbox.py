@@ -22,6 +22,7 @@ from world.model.plant import aged_plan
 from world.model.scenario import Scenario
 from world.runtime.codec import DropCounter, WireError
 from world.runtime.keys import KeySpace
+from world.runtime.options import POLISH_MAX_LAG
 from world.runtime.session import Event, Inbox, Presence, RunFailedError, StopFlag
 from world.runtime.wire import BestWire, Limits, StateMessage, decode_state
 
@@ -68,6 +69,7 @@ class Mailbox:
         self.nbr_index, self.nbr_weight = scenario.neighbor_table()
         self.dt_s = scenario.run.dt_s
         self.any_number = range(0, self.limits.generations + 1)
+        self.polished_after = scenario.ccpso.generations - scenario.ccpso.polish_generations
         self.wire = BestWire(self.limits)
         self.stall_alarm_s = STALL_ALARM_S
         self.step = 0
@@ -214,22 +216,13 @@ class Mailbox:
             ]
         return self._participants
 
-    def exchange(
-        self,
-        publish: Callable[[int, np.ndarray], None],
-        lag: Callable[[int], int] | None = None,
-    ) -> Exchange:
-        """The controller's exchange for this robot alone (batch B = 1). lag(l): with a max_lag,
-        how far behind a neighbour's newest best may be in round l (default: max_lag)."""
+    def exchange(self, publish: Callable[[int, np.ndarray], None]) -> Exchange:
+        """The controller's exchange for this robot alone (batch B = 1)."""
         nbr_index, nbr_weight = self.nbr_index[self.robot], self.nbr_weight[self.robot]
         width = len(nbr_index)
         budget_s = self.options.round_budget_s
         max_lag = self.options.max_lag
-        if lag is None:
-
-            def lag(number: int) -> int:
-                return max_lag
-
+        lag = self.round_lag
         newest_number = self.step_newest_number
 
         def exchange(number: int, plans: np.ndarray) -> np.ndarray:
@@ -265,6 +258,16 @@ class Mailbox:
             return out
 
         return exchange
+
+    def round_lag(self, number: int) -> int:
+        """With a max_lag (real time): how far behind a neighbour's newest best may be in round
+        `number`, at most POLISH_MAX_LAG in the last polish_generations of the L
+        (docs/decisions.md, "A loose lag while the swarm searches")."""
+        max_lag = self.options.max_lag
+        assert max_lag is not None, "exact rounds have no lag"
+        if number > self.polished_after:
+            return min(max_lag, POLISH_MAX_LAG)
+        return max_lag
 
     def _awaited(self, number: int) -> tuple[str, int] | None:
         """The tag of the first best of `number` a round still waits for."""
