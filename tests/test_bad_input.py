@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -11,6 +12,7 @@ from helpers import Processes, finish
 
 from world.model.record import RunRecord
 from world.model.scenario_file import default_scenario, scenario_from_dict
+from world.runtime.cli import check_writable_folder
 
 
 def one_error_line(processes: Processes, *argv: str) -> str:
@@ -68,6 +70,26 @@ def test_the_world_refuses_a_folder_as_its_record_before_the_run(
     line = one_error_line(processes, "-m", "world", "--run-id", "r", "--out", str(tmp_path))
     assert "is a folder; give the record's file name" in line
     assert not list(tmp_path.iterdir()), "nothing written"
+
+
+def test_processes_checking_one_folder_at_once_do_not_refuse_each_other(tmp_path: Path) -> None:
+    """A world and a viewer check their --out/--save folder together at launch; a shared probe
+    file name once let one delete the other's probe, refusing a writable folder."""
+    refused: list[str] = []
+
+    def check_often() -> None:
+        for _ in range(200):
+            try:
+                check_writable_folder(tmp_path, "--out")
+            except SystemExit:
+                refused.append("--out")
+
+    threads = [threading.Thread(target=check_often) for _ in range(4)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    assert refused == [] and list(tmp_path.iterdir()) == []
 
 
 def test_the_world_refuses_an_observer_wait_out_of_range(

@@ -11,6 +11,7 @@ import importlib.metadata
 import logging
 import math
 import sys
+import tempfile
 from pathlib import Path
 from typing import NoReturn
 
@@ -55,11 +56,11 @@ def check_out_file(path: Path, option: str = "--out") -> None:
 
 
 def check_writable_folder(folder: Path, option: str) -> None:
-    """Fail (exit 2) unless a file can be written in `folder`."""
-    probe = folder / ".ccmpc-write-probe"
+    """Fail (exit 2) unless a file can be written in `folder`. The probe's name is unique, so
+    processes checking one folder at once (a world and a viewer) cannot delete each other's."""
     try:
-        probe.write_text("")
-        probe.unlink()
+        with tempfile.NamedTemporaryFile(dir=folder, prefix=".ccmpc-write-probe-"):
+            pass
     except OSError as exc:
         fail(f"{option}: cannot write in folder {str(folder)!r}: {exc.strerror or exc}")
 
