@@ -4,7 +4,10 @@ The distributed run is the real launcher (`python -m scripts.launch`, peer mode 
 this process joins its network only to watch: the run's wall time is from every process being
 ready to the telemetry of the last step, so process start-up (imports, loading the compiled
 kernels) is reported apart. The in-process run is measured in the same invocation, after a
-one-step warm-up.
+one-step warm-up, and then the exchange's floor (`scripts.bench_floor`: the same processes,
+keys, sizes and ring, no optimisation). The floor's rounds keep both cores about 93 % busy,
+so the run can take little less than the floor's rounds plus the in-process work spread over
+the cores: that bound is reported beside the run, in the same minute.
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ from pathlib import Path
 import zenoh
 
 from agents.inprocess import run_inprocess
+from scripts.bench_floor import floor
 from scripts.cli import check_duration
 from scripts.network import free_port
 from world.model.record import RunRecord
@@ -30,7 +34,7 @@ from world.model.scenario_file import default_scenario, with_overrides
 from world.runtime.codec import WireError
 from world.runtime.host_cpu import describe_shares, step_shares_percent
 from world.runtime.keys import KeySpace, new_run_id
-from world.runtime.session import Presence, session_config
+from world.runtime.session import CONNECT_RETRY, Presence, session_config
 from world.runtime.spawn import child_environment
 from world.runtime.telemetry import decode_telemetry
 
@@ -58,7 +62,10 @@ def distributed_run(duration_s: float, scenario: Scenario, out: Path) -> dict[st
     presence = Presence(keys)
     robots = set(range(scenario.robot_count))
     ready_at = last_at = 0.0
-    with zenoh.open(session_config(mode="peer", connect=[endpoint])) as session:
+    config = session_config(mode="peer", connect=[endpoint])
+    # Retry every 50 ms, not up to every 1 s: a short run ends before a slow retry lands.
+    config.insert_json5("connect/retry", json.dumps({**CONNECT_RETRY, "period_max_ms": 50}))
+    with zenoh.open(config) as session:
         watch = session.liveliness().declare_subscriber(
             keys.presence(),
             lambda s: events.put(
@@ -101,21 +108,38 @@ def distributed_run(duration_s: float, scenario: Scenario, out: Path) -> dict[st
     }
 
 
-def bench_distributed(duration_s: float = 100.0) -> dict[str, float]:
-    """Distributed and in-process wall times of the paper's scenario, and their ratio."""
+FLOOR_ROUNDS = 5000
+
+
+def bench_distributed(
+    duration_s: float = 100.0, floor_rounds: int = FLOOR_ROUNDS
+) -> dict[str, float]:
+    """Distributed and in-process wall times of the paper's scenario, their ratio, and the
+    bound the exchange's floor sets."""
     scenario = with_overrides(default_scenario(), duration_s=duration_s)
     load_before = os.getloadavg()[0]
     with tempfile.TemporaryDirectory() as tmp:
         distributed = distributed_run(duration_s, scenario, Path(tmp) / "run.npz")
     inprocess_s = inprocess_wall_s(scenario)
+    floor_round_ms = floor(scenario.robot_count, floor_rounds)["round_ms"]
+    rounds = scenario.step_count * (scenario.ccpso.generations + 1)
+    floor_s = floor_round_ms * rounds / 1e3
+    cores = min(os.cpu_count() or 1, scenario.robot_count)
+    bound_s = floor_s + inprocess_s / cores
     return {
         **{f"distributed_{k}": v for k, v in distributed.items()},
         "inprocess_wall_s": inprocess_s,
         "ratio_distributed_to_inprocess": distributed["wall_s"] / inprocess_s,
+        "floor_round_ms": floor_round_ms,
+        "floor_s": floor_s,
+        "bound_s": bound_s,
+        "ratio_distributed_to_bound": distributed["wall_s"] / bound_s,
+        "ratio_bound_to_inprocess": bound_s / inprocess_s,
         # Other work on the machine slows synchronous rounds most: report it with the figures.
         "loadavg_1min_before": load_before,
         "loadavg_1min_after": os.getloadavg()[0],
         "robots": scenario.robot_count,
+        "cores": cores,
         "steps": scenario.step_count,
         "generations": scenario.ccpso.generations,
     }
@@ -135,7 +159,11 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     check_duration(args.duration)
-    results = bench_distributed(args.duration)
+    try:
+        results = bench_distributed(args.duration)
+    except RuntimeError as exc:  # a run that failed is reported, not a traceback
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
     if args.json:
         print(json.dumps(results, indent=2))
     else:
@@ -147,6 +175,12 @@ def main(argv: list[str] | None = None) -> int:
             f"{results['distributed_round_ms']:.3f} ms per generation round\n"
             f"in-process    {results['inprocess_wall_s']:.1f} s wall\n"
             f"ratio         {results['ratio_distributed_to_inprocess']:.2f}x\n"
+            f"floor         {results['floor_round_ms']:.3f} ms per round with no optimisation, "
+            f"{results['floor_s']:.1f} s for the run's rounds\n"
+            f"bound         {results['bound_s']:.1f} s: the floor plus the in-process work over "
+            f"{results['cores']} cores, "
+            f"{results['ratio_bound_to_inprocess']:.2f}x in-process; "
+            f"the run is {results['ratio_distributed_to_bound']:.2f}x the bound\n"
             f"load average  {results['loadavg_1min_before']:.1f} before, "
             f"{results['loadavg_1min_after']:.1f} after (2 cores: above 2 means contention)"
         )

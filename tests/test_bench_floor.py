@@ -7,10 +7,12 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 from helpers import ScenarioFile, assert_same_record, loopback_endpoint
 
 from agents.inprocess import run_inprocess
 from agents.runtime.trace import TRACE_ENV
+from scripts.bench_distributed import bench_distributed
 from scripts.bench_floor import decompose, floor
 from world.model.record import RunRecord
 from world.model.scenario_file import load_scenario
@@ -44,3 +46,13 @@ def test_a_traced_lockstep_run_equals_inprocess_and_every_round_is_traced(
 def test_the_floor_of_three_processes_runs() -> None:
     result = floor(3, 20)
     assert result["round_ms"] > 0
+
+
+def test_the_lockstep_benchmark_reports_the_floors_bound_beside_the_run() -> None:
+    result = bench_distributed(duration_s=0.4, floor_rounds=20)
+    rounds = result["steps"] * (result["generations"] + 1)
+    assert result["floor_s"] == result["floor_round_ms"] * rounds / 1e3
+    assert result["bound_s"] == result["floor_s"] + result["inprocess_wall_s"] / result["cores"]
+    assert result["ratio_distributed_to_bound"] * result["bound_s"] == pytest.approx(
+        result["distributed_wall_s"]
+    )
