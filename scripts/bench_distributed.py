@@ -38,12 +38,19 @@ from world.runtime.session import CONNECT_RETRY, Presence, session_config
 from world.runtime.spawn import child_environment
 from world.runtime.telemetry import decode_telemetry
 
+FLOOR_ROUNDS = 5000  # about 2 s of floor, so it runs in the same minute as the run it bounds
+
 
 def inprocess_wall_s(scenario: Scenario) -> float:
     run_inprocess(with_overrides(scenario, duration_s=scenario.run.dt_s))  # load the kernels
     start = time.perf_counter()
     run_inprocess(scenario)
     return time.perf_counter() - start
+
+
+def exchange_rounds(scenario: Scenario) -> int:
+    """The run's exchange rounds: numbers 0..L in every step."""
+    return scenario.step_count * (scenario.ccpso.generations + 1)
 
 
 def distributed_run(duration_s: float, scenario: Scenario, out: Path) -> dict[str, float]:
@@ -97,18 +104,14 @@ def distributed_run(duration_s: float, scenario: Scenario, out: Path) -> dict[st
         raise RuntimeError(f"the distributed run failed (exit status {launcher.returncode})")
     record = RunRecord.load(out)
     wall_s = last_at - ready_at
-    rounds = scenario.step_count * (scenario.ccpso.generations + 1)  # numbers 0..L per step
     return {
         "startup_s": ready_at - spawned,
         "wall_s": wall_s,
-        "round_ms": wall_s / rounds * 1e3,
+        "round_ms": wall_s / exchange_rounds(scenario) * 1e3,
         "agent_step_ms": float(record.compute_s.mean() * 1e3),
         **(step_shares_percent(record.cpu_stolen, record.cpu_idle) or {}),
         "E_T": float(record.E_T),
     }
-
-
-FLOOR_ROUNDS = 5000
 
 
 def bench_distributed(
@@ -122,8 +125,7 @@ def bench_distributed(
         distributed = distributed_run(duration_s, scenario, Path(tmp) / "run.npz")
     inprocess_s = inprocess_wall_s(scenario)
     floor_round_ms = floor(scenario.robot_count, floor_rounds)["round_ms"]
-    rounds = scenario.step_count * (scenario.ccpso.generations + 1)
-    floor_s = floor_round_ms * rounds / 1e3
+    floor_s = floor_round_ms * exchange_rounds(scenario) / 1e3
     cores = min(os.cpu_count() or 1, scenario.robot_count)
     bound_s = floor_s + inprocess_s / cores
     return {

@@ -12,7 +12,7 @@ from helpers import ScenarioFile, assert_same_record, loopback_endpoint
 
 from agents.inprocess import run_inprocess
 from agents.runtime.trace import TRACE_ENV
-from scripts.bench_distributed import bench_distributed
+from scripts.bench_distributed import bench_distributed, exchange_rounds
 from scripts.bench_floor import decompose, floor
 from world.model.record import RunRecord
 from world.model.scenario_file import load_scenario
@@ -38,8 +38,7 @@ def test_a_traced_lockstep_run_equals_inprocess_and_every_round_is_traced(
     scenario = load_scenario(toml)
     assert_same_record(RunRecord.load(out), run_inprocess(scenario))
     parts = decompose(tmp_path, scenario.robot_count)
-    rounds = scenario.step_count * (scenario.ccpso.generations + 1)  # numbers 0..L per step
-    assert parts["rounds_per_agent"] == rounds
+    assert parts["rounds_per_agent"] == exchange_rounds(scenario)
     assert all(np.isfinite(value) for value in parts.values())
 
 
