@@ -32,6 +32,7 @@ from world.model.record import RunRecord
 from world.model.scenario import Scenario
 from world.runtime.cli import EXIT_FAILED, EXIT_OK, EXIT_STOPPED
 from world.runtime.codec import WireError
+from world.runtime.host_cpu import read_process_cpu_s
 from world.runtime.keys import KeySpace
 from world.runtime.members import (
     VIEWER,
@@ -333,6 +334,9 @@ class Supervisor:
         self.restarts = 0
         self.ready_at: float | None = None
         self.agent_memory: list[Footprint] = []  # each agent's, when all were ready
+        self.agent_cpu_at_ready: dict[str, tuple[int, float]] = {}  # name -> (pid, CPU s)
+        # (the agents' CPU seconds from ready to the telemetry of step k, k): None until then
+        self.agents_cpu: tuple[float, int] | None = None
         self.session: zenoh.Session | None = None
         self.entities: list = []  # what the session declared, undeclared before it closes
         self.events: queue.SimpleQueue[tuple[str, object, object]] = queue.SimpleQueue()
@@ -422,12 +426,36 @@ class Supervisor:
             if self.ready_at is None and self.presence.world and self.robots <= self.presence.ready:
                 self.ready_at = time.perf_counter()
                 self.agent_memory = self._agent_memory()
+                self.agent_cpu_at_ready = self._agent_cpu()
                 if self.session is not None:  # the world holds step 0 until it sees this
                     token = self.session.liveliness().declare_token(self.keys.alive_launcher())
                     self.entities.append(token)
         else:
             with contextlib.suppress(WireError):
-                self.progress.update(decode_telemetry(a, limits=self.limits).k + 1)  # type: ignore[arg-type]
+                k = decode_telemetry(a, limits=self.limits).k  # type: ignore[arg-type]
+                self.progress.update(k + 1)
+                if k == self.scenario.step_count - 2:  # the agents are all still there
+                    self._count_agent_cpu(k)
+
+    def _agent_cpu(self) -> dict[str, tuple[int, float]]:
+        """Each live agent's (pid, CPU seconds so far), where /proc can say."""
+        found = {}
+        for name, proc in self.children.procs.items():
+            if name.startswith("agent "):
+                cpu_s = read_process_cpu_s(proc.pid)
+                if cpu_s is not None:
+                    found[name] = (proc.pid, cpu_s)
+        return found
+
+    def _count_agent_cpu(self, k: int) -> None:
+        """The agents' CPU time since ready, to the telemetry of step k: only when the same
+        processes were measured at both ends (none restarted, lost or unreadable)."""
+        now, before = self._agent_cpu(), self.agent_cpu_at_ready
+        same = now.keys() == before.keys() and all(now[n][0] == before[n][0] for n in now)
+        if before and same:
+            spent_s = sum(cpu_s for _, cpu_s in now.values())
+            spent_s -= sum(cpu_s for _, cpu_s in before.values())
+            self.agents_cpu = (spent_s, k)
 
     def _agent_memory(self) -> list[Footprint]:
         """Each live agent's memory now (none where /proc cannot say)."""
@@ -474,6 +502,7 @@ class Supervisor:
                 startup_s=ready_at - self.start,
                 restarts=self.restarts,
                 memory=describe_footprints(self.agent_memory),
+                agents_cpu=self.agents_cpu,
             )
         )
         for description in self.lost.values():  # the run completed without these controllers

@@ -8,6 +8,7 @@ line for anything abnormal (missing inputs, stale bests in lockstep, restarts, l
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -32,13 +33,18 @@ def summary(
     startup_s: float | None = None,
     restarts: int = 0,
     memory: str | None = None,
+    agents_cpu: tuple[float, int] | None = None,
 ) -> str:
-    """The summary's lines for a run of `mode` ("lockstep", "realtime" or "inproc")."""
+    """The summary's lines for a run of `mode` ("lockstep", "realtime" or "inproc").
+    agents_cpu: the agents' CPU seconds from every process being ready to the telemetry of
+    step k, and k."""
     lines = _core_lines(scenario, record, wall_s)
     if startup_s is not None:
         lines.append(f"startup       {startup_s:.2f} s until every process was ready")
     if memory is not None:
         lines.append(f"memory        {memory}, when every process was ready")
+    if agents_cpu is not None:
+        lines += agents_cpu_lines(scenario, record, *agents_cpu, realtime=mode == "realtime")
     if mode == "realtime":
         lines += realtime_lines(record)
     else:
@@ -106,6 +112,27 @@ def settling_lines(scenario: Scenario, record: RunRecord) -> list[str]:
     if gaps.size:
         lines.append(f"Nash gap      mean {gaps.mean():.2g}, max {gaps.max():.2g} per robot-step")
     return lines
+
+
+def agents_cpu_lines(
+    scenario: Scenario, record: RunRecord, cpu_s: float, k: int, *, realtime: bool
+) -> list[str]:
+    """The agents' CPU time per generation they reported in steps 0..k (all their threads:
+    the search, the exchange, Zenoh's); in real time, beside what the machine's cores give
+    each robot-generation when every robot runs all L in every period."""
+    generations = int(record.generations[: k + 1].sum())
+    if generations == 0:
+        return []
+    line = f"agents' CPU   {1e6 * cpu_s / generations:.0f} µs per robot-generation, all threads"
+    if realtime:
+        cores = os.cpu_count() or 1
+        robots, full = scenario.robot_count, scenario.ccpso.generations
+        budget_us = 1e6 * cores * scenario.run.dt_s / (robots * full)
+        line += (
+            f" ({cores} cores give {budget_us:.0f} µs for all {full} of {robots} robots every "
+            f"{scenario.run.dt_s:g} s)"
+        )
+    return [line]
 
 
 def _lockstep_lines(record: RunRecord) -> list[str]:

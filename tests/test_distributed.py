@@ -47,6 +47,7 @@ def test_three_robots_over_zenoh_equal_inprocess(
     assert re.search(
         r"memory +\d+ MiB resident, \d+ MiB proportional per agent \(medians of 3\)", stdout
     )
+    assert re.search(r"agents' CPU +[1-9]\d* µs per robot-generation, all threads\n", stdout)
     assert_same_record(RunRecord.load(out), run_inprocess(load_scenario(toml)))
 
 

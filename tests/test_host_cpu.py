@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
+import time
 from pathlib import Path
 
 import numpy as np
 
 from agents.inprocess import run_inprocess
-from scripts.summary import host_cpu_lines
+from scripts.summary import agents_cpu_lines, host_cpu_lines
 from world.model.record import RunRecord
 from world.model.scenario_file import default_scenario, with_overrides
 from world.runtime.host_cpu import (
@@ -18,6 +20,7 @@ from world.runtime.host_cpu import (
     describe_shares,
     interval_shares_percent,
     read_cpu_times,
+    read_process_cpu_s,
     step_shares_percent,
 )
 
@@ -135,3 +138,37 @@ def test_the_summary_sets_the_steal_of_steps_that_missed_a_deadline_against_the_
     assert host_cpu_lines(dataclasses.replace(robbed, deadline_met=met))[1] == (
         "              1 step with a missed deadline: 30.0 % stolen, the other steps 3.0 %"
     )
+
+
+def test_a_process_cpu_time_counts_from_the_end_of_its_command_name(tmp_path: Path) -> None:
+    """utime and stime are fields 14 and 15 of /proc/PID/stat, counted after the command name,
+    which may hold spaces and parentheses."""
+    (tmp_path / "7").mkdir()
+    fields = "S 1 7 7 0 -1 4194304 10 0 0 0 250 50 0 0 20 0 3 0 100"
+    (tmp_path / "7" / "stat").write_text(f"7 (a (b) c) {fields}\n")
+    assert read_process_cpu_s(7, tmp_path) == 300 / os.sysconf("SC_CLK_TCK")
+    (tmp_path / "8").mkdir()
+    (tmp_path / "8" / "stat").write_text("8 (short) S 1\n")
+    assert read_process_cpu_s(8, tmp_path) is None
+    assert read_process_cpu_s(9, tmp_path) is None  # gone
+    busy_until = time.process_time() + 0.05
+    while time.process_time() < busy_until:
+        pass
+    if Path("/proc/self/stat").exists():
+        assert read_process_cpu_s(os.getpid()) >= 0.05 - 2 / os.sysconf("SC_CLK_TCK")
+
+
+def test_the_agents_cpu_line_sets_a_generation_against_what_the_cores_give() -> None:
+    scenario = with_overrides(default_scenario(3), duration_s=0.8)  # 4 steps
+    record = run_inprocess(scenario)
+    generations = int(record.generations[:3].sum())  # steps 0..2
+    lines = agents_cpu_lines(scenario, record, 0.75 * generations * 1e-6 * 400, 2, realtime=True)
+    cores = os.cpu_count() or 1
+    budget_us = 1e6 * cores * scenario.run.dt_s / (3 * scenario.ccpso.generations)
+    assert lines == [
+        f"agents' CPU   300 µs per robot-generation, all threads ({cores} cores give "
+        f"{budget_us:.0f} µs for all {scenario.ccpso.generations} of 3 robots every 0.2 s)"
+    ]
+    assert agents_cpu_lines(scenario, record, 0.3 * generations * 1e-3, 2, realtime=False) == [
+        "agents' CPU   300 µs per robot-generation, all threads"
+    ]

@@ -15,12 +15,14 @@ The counters are in clock ticks (USER_HZ, 100 per second on Linux) summed over a
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 PROC_STAT = Path("/proc/stat")
+PROC = Path("/proc")
 
 
 @dataclass(frozen=True)
@@ -50,6 +52,22 @@ def read_cpu_times(path: Path = PROC_STAT) -> CpuTimes | None:
         return None
     user, nice, system, idle, iowait, irq, softirq, steal = (int(p) for p in parts[1:9])
     return CpuTimes(busy=user + nice + system + irq + softirq, idle=idle + iowait, stolen=steal)
+
+
+def read_process_cpu_s(pid: int, proc: Path = PROC) -> float | None:
+    """Process pid's CPU time so far, user and system, all its threads, in seconds; None when
+    it has gone or /proc cannot say."""
+    try:
+        text = (proc / str(pid) / "stat").read_text()
+    except (OSError, ValueError):  # ValueError: not text
+        return None
+    # The command name, in parentheses, may hold spaces: the fields count from its end.
+    fields = text[text.rfind(")") + 2 :].split()
+    try:
+        user, system = int(fields[11]), int(fields[12])
+    except (IndexError, ValueError):
+        return None
+    return (user + system) / os.sysconf("SC_CLK_TCK")
 
 
 def cpu_shares(before: CpuTimes | None, after: CpuTimes | None) -> tuple[float, float]:
