@@ -434,7 +434,8 @@ class Supervisor:
             with contextlib.suppress(WireError):
                 k = decode_telemetry(a, limits=self.limits).k  # type: ignore[arg-type]
                 self.progress.update(k + 1)
-                if k == self.scenario.step_count - 2:  # the agents are all still there
+                # the agents are all still there (the next step too, if this one's was lost)
+                if k >= self.scenario.step_count - 2 and self.agents_cpu is None:
                     self._count_agent_cpu(k)
 
     def _agent_cpu(self) -> dict[str, tuple[int, float]]:
