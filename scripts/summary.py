@@ -125,7 +125,7 @@ def agents_cpu_lines(
         return []
     line = f"agents' CPU   {1e6 * cpu_s / generations:.0f} µs per robot-generation, all threads"
     if realtime:
-        cores = os.cpu_count() or 1
+        cores = len(os.sched_getaffinity(0))  # the cores this run may use, not the machine's
         robots, full = scenario.robot_count, scenario.ccpso.generations
         budget_us = 1e6 * cores * scenario.run.dt_s / (robots * full)
         line += (

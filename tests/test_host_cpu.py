@@ -163,7 +163,7 @@ def test_the_agents_cpu_line_sets_a_generation_against_what_the_cores_give() -> 
     record = run_inprocess(scenario)
     generations = int(record.generations[:3].sum())  # steps 0..2
     lines = agents_cpu_lines(scenario, record, 0.75 * generations * 1e-6 * 400, 2, realtime=True)
-    cores = os.cpu_count() or 1
+    cores = len(os.sched_getaffinity(0))
     budget_us = 1e6 * cores * scenario.run.dt_s / (3 * scenario.ccpso.generations)
     assert lines == [
         f"agents' CPU   300 µs per robot-generation, all threads ({cores} cores give "

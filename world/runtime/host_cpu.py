@@ -9,7 +9,8 @@ these counters at every step, so that a record says, step by step, how much of t
 CPU time was stolen and how much was left idle; the benchmarks report the same over their runs.
 
 The counters are in clock ticks (USER_HZ, 100 per second on Linux) summed over all CPUs: a
-200 ms step on 2 cores spans 40 ticks, so a step's shares are exact to about 2.5 %.
+200 ms step on 2 cores spans 40 ticks, so a step's shares are exact to about 2.5 %. One
+process's CPU time (all its threads) comes from /proc/PID/stat, in the same ticks.
 """
 
 from __future__ import annotations
@@ -21,8 +22,9 @@ from pathlib import Path
 
 import numpy as np
 
+from world.runtime.memory import PROC
+
 PROC_STAT = Path("/proc/stat")
-PROC = Path("/proc")
 
 
 @dataclass(frozen=True)
