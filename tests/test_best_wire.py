@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 from test_wire import BAD_BESTS, LIMITS, LOOKALIKE_BESTS, N, best_fields, plan, raw
 
-from world.runtime.codec import WireError
+from world.runtime import wire as wire_module
+from world.runtime.codec import StaleStepError, WireError
 from world.runtime.wire import BestWire, Limits, decode_best, encode_best
 
 
@@ -35,7 +36,7 @@ def _answer(call):
     try:
         best = call()
     except WireError as exc:
-        return ("refused", str(exc))
+        return ("refused", type(exc).__name__, str(exc))
     return (best.k, best.number, best.robot, best.plan.tobytes(), best.plan.flags.writeable)
 
 
@@ -49,6 +50,18 @@ PAYLOADS = [
     raw(**best_fields(k=2)).replace(b"\xa1k\x02", b"\xa1k\xd0\x02"),  # 2 as an int8
     encode_best(2, 1, 1, plan())[:-1],
     encode_best(2, 1, 1, plan()) + b"\x00",
+    # Of the step before (stale, refused before the number or the plan is read) and their
+    # lookalikes: a number out of range or in another form, a plan out of its box or NaN.
+    *(encode_best(1, number, 1, plan()) for number in (0, 3, 4, 127, 128, 255)),
+    encode_best(1, 1, 1, np.full((N, 2), np.nan)),
+    encode_best(1, 1, 1, plan() + 9.0),
+    encode_best(1, 1, 0, plan()),
+    encode_best(0, 1, 1, plan()),
+    raw(**best_fields(k=1, l=1)).replace(b"\xa1l\x01", b"\xa1l\xcc\x01"),
+    raw(**best_fields(k=1, l=1)).replace(b"\xa1l\x01", b"\xa1l\xcd\x00\x01"),
+    raw(**best_fields(k=1, l=1.0)),
+    encode_best(1, 1, 1, plan())[:-1],
+    encode_best(1, 1, 1, plan()) + b"\x00",
 ]
 
 
@@ -61,6 +74,16 @@ def test_decode_answers_as_decode_best(ahead: int, numbers: range) -> None:
         mine = _answer(lambda p=payload: wire.decode(p, **args))
         theirs = _answer(lambda p=payload: decode_best(p, limits=LIMITS, **args))
         assert mine == theirs, payload
+
+
+def test_a_best_of_the_step_before_is_refused_without_decode_best(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """In real time neighbours still refining a step send many of its bests after it ends."""
+    wire = BestWire(LIMITS)
+    monkeypatch.setattr(wire_module, "decode_best", None)  # any call would fail
+    with pytest.raises(StaleStepError, match="stale: step 1, expected 2"):
+        wire.decode(wire.encode(1, 3, 1, plan()), robot=1, step=2, numbers=range(0, 4), ahead=1)
 
 
 def test_a_well_formed_best_takes_the_matched_bytes() -> None:

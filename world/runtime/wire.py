@@ -30,6 +30,7 @@ from world.runtime.codec import (
     DTYPES,
     SCHEMA_VERSION,
     Payload,
+    StaleStepError,
     WireError,
     check_finite,
     check_sender,
@@ -319,9 +320,10 @@ class BestWire:
 
     encode(k, l, robot, plan) gives encode_best's bytes. decode first matches a payload
     against those bytes (what encode_best writes for that sender and an accepted step), reads
-    the number and the plan from their places and checks them as `_canonical_best` does;
-    anything else goes to decode_best, so what is accepted, and every refusal's reason, stay
-    decode_best's.
+    the number and the plan from their places and checks them as `_canonical_best` does; such
+    a best of the step just left is refused as stale as decode_best refuses it (in real time
+    neighbours still refining it send many); anything else goes to decode_best, so what is
+    accepted, and every refusal's reason, stay decode_best's.
     """
 
     def __init__(self, limits: Limits) -> None:
@@ -372,12 +374,37 @@ class BestWire:
             data = payload if isinstance(payload, bytes) else payload_bytes(payload)
             best = self._matched(data, robot, step, numbers, ahead)
             if best is None:
+                self._refuse_last_steps(data, robot, step)
                 payload = data
         if best is not None:
             return best
         return decode_best(
             payload, robot=robot, limits=limits, step=step, numbers=numbers, ahead=ahead
         )
+
+    def _refuse_last_steps(self, data: bytes, robot: int, step: int) -> None:
+        """Raise decode_best's StaleStepError if `data` is encode_best's bytes for `robot` and
+        step - 1: decode_best refuses those on their step before it reads the number or the
+        plan, so neither needs a look beyond its form."""
+        k = step - 1
+        if k < 0:
+            return
+        head = self._head(k)
+        if not data.startswith(head):
+            return
+        at = len(head)
+        if at < len(data) and data[at] < 0x80:  # the number: a positive fixint, or 128..255
+            at += 1
+        elif data.startswith(b"\xcc", at) and at + 1 < len(data) and data[at + 1] >= 0x80:
+            at += 2
+        else:
+            return
+        tail = self._tail(robot)
+        if (
+            data.startswith(tail, at)
+            and len(data) == at + len(tail) + self.limits.plan_layout[0].size
+        ):
+            raise StaleStepError(f"stale: step {k}, expected {step}", k)
 
     def _matched(
         self, data: bytes, robot: int, step: int, numbers: range, ahead: int
