@@ -32,7 +32,7 @@ from world.model.record import RunRecord
 from world.model.scenario import Scenario
 from world.model.scenario_file import default_scenario, with_overrides
 from world.runtime.codec import WireError
-from world.runtime.host_cpu import describe_shares, step_shares_percent
+from world.runtime.host_cpu import describe_shares, step_shares_percent, usable_cores
 from world.runtime.keys import KeySpace, new_run_id
 from world.runtime.session import CONNECT_RETRY, Presence, session_config
 from world.runtime.spawn import child_environment
@@ -126,7 +126,7 @@ def bench_distributed(
     inprocess_s = inprocess_wall_s(scenario)
     floor_round_ms = floor(scenario.robot_count, floor_rounds)["round_ms"]
     floor_s = floor_round_ms * exchange_rounds(scenario) / 1e3
-    cores = min(os.cpu_count() or 1, scenario.robot_count)
+    cores = min(usable_cores(), scenario.robot_count)
     bound_s = floor_s + inprocess_s / cores
     return {
         **{f"distributed_{k}": v for k, v in distributed.items()},

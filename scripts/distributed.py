@@ -438,14 +438,17 @@ class Supervisor:
                 if k >= self.scenario.step_count - 2 and self.agents_cpu is None:
                     self._count_agent_cpu(k)
 
+    def _agents(self) -> list[tuple[str, int]]:
+        """(name, pid) of each agent process the run holds now."""
+        return [(n, p.pid) for n, p in self.children.procs.items() if n.startswith("agent ")]
+
     def _agent_cpu(self) -> dict[str, tuple[int, float]]:
         """Each live agent's (pid, CPU seconds so far), where /proc can say."""
         found = {}
-        for name, proc in self.children.procs.items():
-            if name.startswith("agent "):
-                cpu_s = read_process_cpu_s(proc.pid)
-                if cpu_s is not None:
-                    found[name] = (proc.pid, cpu_s)
+        for name, pid in self._agents():
+            cpu_s = read_process_cpu_s(pid)
+            if cpu_s is not None:
+                found[name] = (pid, cpu_s)
         return found
 
     def _count_agent_cpu(self, k: int) -> None:
@@ -461,11 +464,10 @@ class Supervisor:
     def _agent_memory(self) -> list[Footprint]:
         """Each live agent's memory now (none where /proc cannot say)."""
         found = []
-        for name, proc in self.children.procs.items():
-            if name.startswith("agent "):
-                footprint = read_footprint(proc.pid)
-                if footprint is not None:
-                    found.append(footprint)
+        for _, pid in self._agents():
+            footprint = read_footprint(pid)
+            if footprint is not None:
+                found.append(footprint)
         return found
 
     def _after_the_end(self, end: float, out: Path, mode: str) -> int:

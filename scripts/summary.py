@@ -8,7 +8,6 @@ line for anything abnormal (missing inputs, stale bests in lockstep, restarts, l
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
@@ -21,7 +20,7 @@ from world.model.convergence import (
 )
 from world.model.record import RunRecord
 from world.model.scenario import Scenario
-from world.runtime.host_cpu import describe_shares, step_shares_percent
+from world.runtime.host_cpu import describe_shares, step_shares_percent, usable_cores
 
 
 def summary(
@@ -125,7 +124,7 @@ def agents_cpu_lines(
         return []
     line = f"agents' CPU   {1e6 * cpu_s / generations:.0f} µs per robot-generation, all threads"
     if realtime:
-        cores = len(os.sched_getaffinity(0))  # the cores this run may use, not the machine's
+        cores = usable_cores()
         robots, full = scenario.robot_count, scenario.ccpso.generations
         budget_us = 1e6 * cores * scenario.run.dt_s / (robots * full)
         line += (

@@ -56,6 +56,11 @@ def read_cpu_times(path: Path = PROC_STAT) -> CpuTimes | None:
     return CpuTimes(busy=user + nice + system + irq + softirq, idle=idle + iowait, stolen=steal)
 
 
+def usable_cores() -> int:
+    """The cores this process may run on (its affinity), not the machine's."""
+    return len(os.sched_getaffinity(0))
+
+
 def read_process_cpu_s(pid: int, proc: Path = PROC) -> float | None:
     """Process pid's CPU time so far, user and system, all its threads, in seconds; None when
     it has gone or /proc cannot say."""

@@ -374,7 +374,7 @@ class BestWire:
             data = payload if isinstance(payload, bytes) else payload_bytes(payload)
             best = self._matched(data, robot, step, numbers, ahead)
             if best is None:
-                self._refuse_last_steps(data, robot, step)
+                self._refuse_step_before(data, robot, step)
                 payload = data
         if best is not None:
             return best
@@ -382,7 +382,7 @@ class BestWire:
             payload, robot=robot, limits=limits, step=step, numbers=numbers, ahead=ahead
         )
 
-    def _refuse_last_steps(self, data: bytes, robot: int, step: int) -> None:
+    def _refuse_step_before(self, data: bytes, robot: int, step: int) -> None:
         """Raise decode_best's StaleStepError if `data` is encode_best's bytes for `robot` and
         step - 1: decode_best refuses those on their step before it reads the number or the
         plan, so neither needs a look beyond its form."""
@@ -390,21 +390,30 @@ class BestWire:
         if k < 0:
             return
         head = self._head(k)
-        if not data.startswith(head):
-            return
-        at = len(head)
-        if at < len(data) and data[at] < 0x80:  # the number: a positive fixint, or 128..255
+        if data.startswith(head) and self._number_and_plan(data, len(head), robot) is not None:
+            raise StaleStepError(f"stale: step {k}, expected {step}", k)
+
+    def _number_and_plan(self, data: bytes, at: int, robot: int) -> tuple[int, int] | None:
+        """(the number, where the plan's bytes start) if `data` from `at` on is what
+        encode_best writes after the step for `robot`, with a plan of the run's size; None for
+        anything else."""
+        if at >= len(data):
+            return None
+        number = data[at]
+        if number < 0x80:  # a positive fixint: msgpack's form for 0..127
             at += 1
-        elif data.startswith(b"\xcc", at) and at + 1 < len(data) and data[at + 1] >= 0x80:
+        elif number == 0xCC and at + 1 < len(data) and data[at + 1] >= 0x80:  # 128..255
+            number = data[at + 1]
             at += 2
         else:
-            return
+            return None
         tail = self._tail(robot)
-        if (
+        if not (
             data.startswith(tail, at)
             and len(data) == at + len(tail) + self.limits.plan_layout[0].size
         ):
-            raise StaleStepError(f"stale: step {k}, expected {step}", k)
+            return None
+        return number, at + len(tail)
 
     def _matched(
         self, data: bytes, robot: int, step: int, numbers: range, ahead: int
@@ -419,24 +428,13 @@ class BestWire:
             if k > min(step + ahead, limits.steps - 1):
                 return None
             head = self._head(k)
-        at = len(head)
-        if at >= len(data):
+        found = self._number_and_plan(data, len(head), robot)
+        if found is None:
             return None
-        number = data[at]
-        if number < 0x80:  # a positive fixint: msgpack's form for 0..127
-            at += 1
-        elif number == 0xCC and at + 1 < len(data) and data[at + 1] >= 0x80:  # 128..255
-            number = data[at + 1]
-            at += 2
-        else:
-            return None
+        number, at = found
         if not (number <= limits.generations and number in numbers):
             return None
-        tail = self._tail(robot)
-        layout, speed_box, turn_box = limits.plan_layout
-        if not (data.startswith(tail, at) and len(data) == at + len(tail) + layout.size):
-            return None
-        at += len(tail)
+        _, speed_box, turn_box = limits.plan_layout
         speeds, turns = self._speeds.unpack_from(data, at), self._turns.unpack_from(data, at)
         if not math.isfinite(sum(speeds) + sum(turns)):  # no NaN or inf: min and max are exact
             return None
