@@ -44,8 +44,9 @@ from world.runtime.session import (
     StopFlag,
     open_session,
     session_config,
+    unix_socket_endpoint,
 )
-from world.runtime.spawn import child_environment
+from world.runtime.spawn import child_environment, run_folder
 from world.runtime.wire import encode_best
 
 R = {name: i for i, name in enumerate(ROUND_FIELDS)}
@@ -53,14 +54,25 @@ C = {name: i for i, name in enumerate(RECEIPT_FIELDS)}
 
 
 def floor_member(
-    run_id: str, robot: int, robots: int, endpoint: str, rounds: int, *, batch: bool = False
+    run_id: str,
+    robot: int,
+    robots: int,
+    endpoint: str,
+    rounds: int,
+    *,
+    batch: bool = False,
+    links: Path | None = None,
 ) -> dict:
-    """One floor process: `rounds` exchanges with its ring neighbours; its round times."""
+    """One floor process: `rounds` exchanges with its ring neighbours; its round times.
+    Member 0 listens on `endpoint`, the others connect to it; with `links`, each listens on its
+    Unix socket there, as the launcher's agents do."""
     lower_priority()
     scenario = default_scenario(robots)
     neighbors = scenario.neighbors[robot]
     keys = KeySpace(run_id)
     listen, connect = ([endpoint], []) if robot == 0 else ([], [endpoint])
+    own = unix_socket_endpoint(links, f"robot-{robot}") if links is not None else None
+    listen = [own] if own is not None else listen
     stop = StopFlag().install()
     inbox, presence = Inbox(), Presence(keys)
     deadline = time.perf_counter() + 60.0
@@ -120,22 +132,27 @@ def floor_member(
 
 def floor(robots: int, rounds: int, *, batch: bool = False) -> dict[str, float]:
     """The floor of `robots` processes: the wall time per round, mean over the members."""
-    run_id, endpoint = new_run_id(), f"tcp/127.0.0.1:{free_port()}"
-    members = [
-        subprocess.Popen(
-            [
-                *(sys.executable, "-m", "scripts.bench_floor", "--member", str(j)),
-                *("--robots", str(robots), "--rounds", str(rounds)),
-                *("--run-id", run_id, "--endpoint", endpoint),
-                *(("--batch",) if batch else ()),
-            ],
-            env=child_environment(),
-            stdout=subprocess.PIPE,
-            text=True,
-        )
-        for j in range(robots)
-    ]
-    outs = [json.loads(m.communicate(timeout=600)[0]) for m in members]
+    run_id = new_run_id()
+    with run_folder("floor") as links:
+        # Linked as the launcher's agents are: by Unix sockets when their paths fit.
+        endpoint = unix_socket_endpoint(links, "robot-0")
+        unix = ("--links", str(links)) if endpoint is not None else ()
+        endpoint = endpoint or f"tcp/127.0.0.1:{free_port()}"
+        members = [
+            subprocess.Popen(
+                [
+                    *(sys.executable, "-m", "scripts.bench_floor", "--member", str(j)),
+                    *("--robots", str(robots), "--rounds", str(rounds)),
+                    *("--run-id", run_id, "--endpoint", endpoint, *unix),
+                    *(("--batch",) if batch else ()),
+                ],
+                env=child_environment(),
+                stdout=subprocess.PIPE,
+                text=True,
+            )
+            for j in range(robots)
+        ]
+        outs = [json.loads(m.communicate(timeout=600)[0]) for m in members]
     if any(m.returncode != 0 for m in members):
         raise RuntimeError("a floor member failed")
     return {
@@ -224,6 +241,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--member", type=int, help=argparse.SUPPRESS)
     parser.add_argument("--run-id", help=argparse.SUPPRESS)
     parser.add_argument("--endpoint", help=argparse.SUPPRESS)
+    parser.add_argument("--links", type=Path, help=argparse.SUPPRESS)
     return parser
 
 
@@ -231,7 +249,13 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.member is not None:
         out = floor_member(
-            args.run_id, args.member, args.robots, args.endpoint, args.rounds, batch=args.batch
+            args.run_id,
+            args.member,
+            args.robots,
+            args.endpoint,
+            args.rounds,
+            batch=args.batch,
+            links=args.links,
         )
         print(json.dumps(out))
         return 0

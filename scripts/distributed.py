@@ -37,7 +37,6 @@ from world.runtime.keys import KeySpace
 from world.runtime.members import (
     VIEWER,
     WORLD,
-    robot_member,
 )
 from world.runtime.memory import Footprint, describe_footprints, read_footprint
 from world.runtime.session import Presence, StopFlag
@@ -256,8 +255,8 @@ def run_distributed(
         if recording:
             logger = _start_logger(viz, keys, network, scenario_file, children.env)
         for j in range(scenario.robot_count):
-            agent = [*common, "--robot", str(j), *network.agent, *(agent_options or [])]
-            agent += network.member_argv(robot_member(j))
+            agent = [*common, "--robot", str(j), *(agent_options or [])]
+            agent += network.agent_argv(j, tmp)
             children.fork_agent(f"agent {j}", agent)
         supervisor = Supervisor(
             scenario, keys, children, stop, startup_timeout_s=startup_timeout_s, restart=restart

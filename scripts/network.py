@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING
 
 import zenoh
 
-from world.runtime.cli import DEFAULT_LEASE_S
+from world.runtime.cli import DEFAULT_LEASE_S, is_loopback
 from world.runtime.keys import KeySpace
 from world.runtime.members import (
     LAUNCHER,
@@ -34,7 +34,12 @@ from world.runtime.secure_config import (
     tls_endpoints,
     zenoh_config,
 )
-from world.runtime.session import StopFlag, check_endpoint, session_settings
+from world.runtime.session import (
+    StopFlag,
+    check_endpoint,
+    session_settings,
+    unix_socket_endpoint,
+)
 
 if TYPE_CHECKING:
     from scripts.distributed import Children
@@ -56,6 +61,15 @@ class Network:
     credentials: Path | None = None  # a prepared run's folder: each child gets its member's
     zenoh_config: Path | None = None  # the user's Zenoh file, passed to every child
     router_listen: str | None = None  # a secure router the launcher starts (tls/HOST:PORT)
+    unix_links: bool = False  # a loopback mesh: the agents link to each other by Unix sockets
+
+    def agent_argv(self, robot: int, folder: Path) -> list[str]:
+        """Robot `robot`'s agent's network options; in a loopback mesh it listens on a Unix
+        socket in the run's private `folder` (docs/decisions.md, "Agents linked by Unix
+        sockets"), or on a free loopback port when that path is too long."""
+        out = [*self.agent, *self.member_argv(robot_member(robot))]
+        link = unix_socket_endpoint(folder, f"robot-{robot}") if self.unix_links else None
+        return out + (["--listen", link] if link is not None else [])
 
     def member_argv(self, member: str) -> list[str]:
         """The options that tell a child which member it is (none for an open run)."""
@@ -106,7 +120,16 @@ class Network:
             ep = check_endpoint(args.connect)
             return cls(("--connect", ep), ("--connect", ep), "client", ep, lease_s, None, zcfg)
         ep = check_endpoint(args.listen or f"tcp/127.0.0.1:{free_port()}")
-        return cls(("--listen", ep), ("--peer", ep), "peer", ep, lease_s, None, zcfg)
+        return cls(
+            ("--listen", ep),
+            ("--peer", ep),
+            "peer",
+            ep,
+            lease_s,
+            None,
+            zcfg,
+            unix_links=is_loopback(ep),
+        )
 
     @classmethod
     def secure_router(

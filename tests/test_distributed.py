@@ -10,6 +10,7 @@ import json
 import os
 import re
 import signal
+import stat
 import tempfile
 import time
 from pathlib import Path
@@ -30,6 +31,7 @@ from agents.inprocess import run_inprocess
 from world.model.record import RunRecord
 from world.model.scenario import Scenario
 from world.model.scenario_file import load_scenario, with_overrides
+from world.runtime.session import UNIX_SOCKET
 from world.runtime.spawn import remove_orphaned_folders
 
 # ---------------------------------------------------------------------------------------------
@@ -234,6 +236,33 @@ def test_a_killed_agent_is_named_and_the_launcher_exits_nonzero(
     assert code == 1
     assert f"agent 1 (pid {victim}) was killed by SIGKILL" in stderr.text
     assert group_gone(launcher.pid)
+
+
+def test_the_agents_of_a_loopback_mesh_link_by_unix_sockets_in_the_runs_private_folder(
+    tmp_path: Path, scenario_file: ScenarioFile, processes: Processes
+) -> None:
+    toml = scenario_file(duration_s=40.0, particles=8, generations=10)
+    launcher = processes.launch("--scenario", str(toml), "--out", str(tmp_path / "run.npz"))
+    stderr = Stderr(launcher)
+    stderr.wait_steps(2)
+    sockets = []
+    for j in range(3):
+        agent = child_pid(launcher.pid, "--robot\x00" + str(j) + "\x00")
+        args = Path(f"/proc/{agent}/cmdline").read_bytes().decode().replace("\0", " ").split()
+        sockets.append(Path(args[args.index("--listen") + 1].removeprefix(UNIX_SOCKET)))
+    folder = sockets[0].parent
+    assert [s.name for s in sockets] == ["robot-0.sock", "robot-1.sock", "robot-2.sock"]
+    assert all(s.parent == folder and stat.S_ISSOCK(s.stat().st_mode) for s in sockets)
+    assert stat.S_IMODE(folder.stat().st_mode) == 0o700  # no other user reaches the agents
+    # Connected sockets named by a listener's path (/proc/net/unix, state 03): each pair of
+    # agents is linked once, and an agent listens on nothing else, so those links are these.
+    rows = [line.split() for line in Path("/proc/net/unix").read_text().splitlines()[1:]]
+    linked = [r[7] for r in rows if len(r) == 8 and r[5] == "03" and Path(r[7]).parent == folder]
+    assert len(linked) >= 3, linked
+    launcher.send_signal(signal.SIGINT)
+    assert launcher.wait(timeout=30) == 130
+    stderr.thread.join(timeout=5)
+    assert not folder.exists()
 
 
 def test_a_sigkilled_launchers_folder_is_removed_by_the_next_launch(

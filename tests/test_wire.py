@@ -6,6 +6,7 @@ import json
 import logging
 import subprocess
 import sys
+from pathlib import Path
 
 import msgpack
 import numpy as np
@@ -17,7 +18,12 @@ from world.runtime.codec import SCHEMA_VERSION, DropCounter, StaleStepError, Wir
 from world.runtime.keys import DEFAULT_PREFIX, KeySpace, check_run_id, new_run_id
 from world.runtime.options import RunOptions
 from world.runtime.served import decode_scenario, decode_served_run, encode_scenario
-from world.runtime.session import check_endpoint, session_config
+from world.runtime.session import (
+    check_endpoint,
+    check_link_endpoint,
+    session_config,
+    unix_socket_endpoint,
+)
 from world.runtime.telemetry import _TELEMETRY_ARRAYS, decode_telemetry, encode_telemetry
 from world.runtime.wire import (
     Limits,
@@ -513,6 +519,32 @@ def test_bad_endpoints_are_refused(endpoint: str) -> None:
 def test_good_endpoints_pass() -> None:
     for endpoint in ("tcp/127.0.0.1:7447", "tcp/[::1]:0", "udp/host-a.local:7448"):
         assert check_endpoint(endpoint) == endpoint
+
+
+@pytest.mark.parametrize(
+    "endpoint",
+    [
+        "unixsock-stream/relative.sock",
+        "unixsock-stream/",
+        "unixsock-stream//a\0b",
+        "unixsock-stream/" + "/a" * 60,
+    ],
+)
+def test_bad_unix_sockets_are_refused(endpoint: str) -> None:
+    with pytest.raises(WireError, match="Unix socket"):
+        check_link_endpoint(endpoint)
+    with pytest.raises(WireError, match="endpoint"):
+        check_endpoint(endpoint)  # where a host and port are needed (a router, --connect)
+
+
+def test_a_session_may_listen_and_connect_on_unix_sockets(tmp_path: Path) -> None:
+    socket = unix_socket_endpoint(tmp_path, "robot-0")
+    assert socket == f"unixsock-stream/{tmp_path.resolve()}/robot-0.sock"
+    assert check_link_endpoint("tcp/127.0.0.1:7447") == "tcp/127.0.0.1:7447"
+    config = session_config(mode="peer", listen=[socket], connect=[socket])
+    assert json.loads(config.get_json("listen/endpoints")) == [socket]
+    assert json.loads(config.get_json("connect/endpoints")) == [socket]
+    assert unix_socket_endpoint(tmp_path / ("x" * 100), "robot-0") is None  # past sun_path
 
 
 def test_stale_payloads_are_counted_and_bad_ones_logged_once_per_source(

@@ -26,7 +26,7 @@ from world.runtime.secure_config import (
     router_settings,
     zenoh_config,
 )
-from world.runtime.session import LOOPBACK_ANY_PORT, session_settings
+from world.runtime.session import LOOPBACK_ANY_PORT, UNIX_SOCKET, session_settings
 
 EXIT_OK = 0
 EXIT_FAILED = 1
@@ -166,7 +166,9 @@ _LOOPBACK_HOSTS = ("localhost", "[::1]", "::1")
 
 
 def is_loopback(endpoint: str) -> bool:
-    """Whether `endpoint` (proto/host:port) listens on this host only."""
+    """Whether `endpoint` (proto/host:port, or a Unix socket) listens on this host only."""
+    if endpoint.startswith(UNIX_SOCKET):
+        return True
     host = endpoint.split("/", 1)[-1].rsplit(":", 1)[0]
     return host in _LOOPBACK_HOSTS or host.startswith("127.")
 

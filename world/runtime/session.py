@@ -14,6 +14,7 @@ import signal
 import threading
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
 import zenoh
@@ -26,6 +27,10 @@ LOOPBACK_ANY_PORT = "tcp/127.0.0.1:0"
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 # A client or peer retries a link it lost (or could not open yet) this often.
 CONNECT_RETRY = {"period_init_ms": 50, "period_max_ms": 1000, "period_increase_factor": 2}
+
+# A socket's path fits in sun_path (108 bytes with its NUL) with Zenoh's ".lock" file's beside it.
+UNIX_SOCKET = "unixsock-stream/"
+MAX_SOCKET_PATH = 100
 
 _ENDPOINT = re.compile(r"(tcp|udp|tls|quic|ws)/(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9_.-]+):(\d{1,5})")
 
@@ -40,6 +45,26 @@ def check_endpoint(endpoint: str) -> str:
     return endpoint
 
 
+def check_link_endpoint(endpoint: str) -> str:
+    """check_endpoint's form, or `unixsock-stream/ABSOLUTE_PATH`: a Unix socket, which links
+    processes on this host only (what the launcher's agents listen on in a loopback mesh)."""
+    if not endpoint.startswith(UNIX_SOCKET):
+        return check_endpoint(endpoint)
+    path = endpoint.removeprefix(UNIX_SOCKET)
+    if not path.startswith("/") or "\0" in path or len(path.encode()) > MAX_SOCKET_PATH:
+        raise WireError(
+            f"endpoint: a Unix socket must be {UNIX_SOCKET}ABSOLUTE_PATH of at most "
+            f"{MAX_SOCKET_PATH} bytes, got {endpoint!r}"
+        )
+    return endpoint
+
+
+def unix_socket_endpoint(folder: Path, name: str) -> str | None:
+    """The endpoint of a Unix socket `name` in `folder`, or None when its path is too long."""
+    path = f"{folder.resolve()}/{name}.sock"
+    return None if len(path.encode()) > MAX_SOCKET_PATH else UNIX_SOCKET + path
+
+
 def session_settings(
     *,
     mode: str = "peer",
@@ -51,8 +76,8 @@ def session_settings(
     """The settings of session_config as a plain dict in Zenoh's configuration layout."""
     if mode not in MODES:
         raise WireError(f"mode: must be one of {', '.join(MODES)}, got {mode!r}")
-    listen = [check_endpoint(e) for e in listen]
-    connect = [check_endpoint(e) for e in connect]
+    listen = [check_link_endpoint(e) for e in listen]
+    connect = [check_link_endpoint(e) for e in connect]
     if mode == "peer" and not listen:
         listen = [LOOPBACK_ANY_PORT]
     if mode == "client" and (listen or not connect):
