@@ -254,8 +254,9 @@ def test_the_agents_of_a_loopback_mesh_link_by_unix_sockets_in_the_runs_private_
     assert [s.name for s in sockets] == ["robot-0.sock", "robot-1.sock", "robot-2.sock"]
     assert all(s.parent == folder and stat.S_ISSOCK(s.stat().st_mode) for s in sockets)
     assert stat.S_IMODE(folder.stat().st_mode) == 0o700  # no other user reaches the agents
-    # Connected sockets named by a listener's path (/proc/net/unix, state 03): each pair of
-    # agents is linked once, and an agent listens on nothing else, so those links are these.
+    # The rounds ran, so each pair of agents is linked (peers do not route for each other), and
+    # an agent listens on nothing else: those links are Unix ones. /proc/net/unix names the
+    # connected ones (state 03) by the listener's path.
     rows = [line.split() for line in Path("/proc/net/unix").read_text().splitlines()[1:]]
     linked = [r[7] for r in rows if len(r) == 8 and r[5] == "03" and Path(r[7]).parent == folder]
     assert len(linked) >= 3, linked

@@ -28,7 +28,7 @@ DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 # A client or peer retries a link it lost (or could not open yet) this often.
 CONNECT_RETRY = {"period_init_ms": 50, "period_max_ms": 1000, "period_increase_factor": 2}
 
-# A socket's path fits in sun_path (108 bytes with its NUL) with Zenoh's ".lock" file's beside it.
+# A Unix socket's path must fit in sun_path, 108 bytes with its NUL; 100 leaves a margin.
 UNIX_SOCKET = "unixsock-stream/"
 MAX_SOCKET_PATH = 100
 
