@@ -11,6 +11,7 @@ import os
 import re
 import signal
 import stat
+import subprocess
 import tempfile
 import time
 from pathlib import Path
@@ -222,13 +223,22 @@ def test_sigint_to_the_group_stops_every_process_and_leaves_a_complete_record(
     assert_same_record(record, reference, ignore=frozenset({"scenario", "incomplete"}))
 
 
+def launched_to_step_2(
+    tmp_path: Path, scenario_file: ScenarioFile, processes: Processes, *options: str
+) -> tuple[subprocess.Popen[str], Stderr]:
+    """A launcher on a 40 s scenario (its record tmp_path/run.npz), once two steps are done."""
+    toml = scenario_file(duration_s=40.0, particles=8, generations=10)
+    out = str(tmp_path / "run.npz")
+    launcher = processes.launch("--scenario", str(toml), "--out", out, *options)
+    stderr = Stderr(launcher)
+    stderr.wait_steps(2)
+    return launcher, stderr
+
+
 def test_a_killed_agent_is_named_and_the_launcher_exits_nonzero(
     tmp_path: Path, scenario_file: ScenarioFile, processes: Processes
 ) -> None:
-    toml = scenario_file(duration_s=40.0, particles=8, generations=10)
-    launcher = processes.launch("--scenario", str(toml), "--out", str(tmp_path / "run.npz"))
-    stderr = Stderr(launcher)
-    stderr.wait_steps(2)
+    launcher, stderr = launched_to_step_2(tmp_path, scenario_file, processes)
     victim = child_pid(launcher.pid, "--robot\x001\x00")
     os.kill(victim, signal.SIGKILL)
     code = launcher.wait(timeout=15)
@@ -241,10 +251,7 @@ def test_a_killed_agent_is_named_and_the_launcher_exits_nonzero(
 def test_the_agents_of_a_loopback_mesh_link_by_unix_sockets_in_the_runs_private_folder(
     tmp_path: Path, scenario_file: ScenarioFile, processes: Processes
 ) -> None:
-    toml = scenario_file(duration_s=40.0, particles=8, generations=10)
-    launcher = processes.launch("--scenario", str(toml), "--out", str(tmp_path / "run.npz"))
-    stderr = Stderr(launcher)
-    stderr.wait_steps(2)
+    launcher, stderr = launched_to_step_2(tmp_path, scenario_file, processes)
     sockets = []
     for j in range(3):
         agent = child_pid(launcher.pid, "--robot\x00" + str(j) + "\x00")
@@ -271,10 +278,7 @@ def test_a_sigkilled_launchers_folder_is_removed_by_the_next_launch(
 ) -> None:
     """SIGKILL cleans nothing up: the launcher's scenario folder (with --router, its private
     keys) stays until a later launch finds its pid gone (once it stayed for good)."""
-    toml = scenario_file(duration_s=40.0, particles=8, generations=10)
-    launcher = processes.launch("--scenario", str(toml), "--out", str(tmp_path / "run.npz"))
-    stderr = Stderr(launcher)
-    stderr.wait_steps(2)
+    launcher, _ = launched_to_step_2(tmp_path, scenario_file, processes)
     left = list(Path(tempfile.gettempdir()).glob(f"ccmpc-run-{launcher.pid}-*"))
     assert len(left) == 1 and (left[0] / "scenario.json").is_file()
     os.killpg(launcher.pid, signal.SIGKILL)
@@ -291,11 +295,8 @@ def test_a_sigkilled_launchers_folder_is_removed_by_the_next_launch(
 def test_when_every_robot_is_gone_the_world_fails_and_keeps_the_steps_done(
     tmp_path: Path, scenario_file: ScenarioFile, processes: Processes
 ) -> None:
-    toml = scenario_file(duration_s=40.0, particles=8, generations=10)
     out = tmp_path / "run.npz"
-    launcher = processes.launch("--scenario", str(toml), "--out", str(out), "--lease", "0.5")
-    stderr = Stderr(launcher)
-    stderr.wait_steps(2)
+    launcher, stderr = launched_to_step_2(tmp_path, scenario_file, processes, "--lease", "0.5")
     for j in range(3):
         os.kill(child_pid(launcher.pid, f"--robot\x00{j}\x00"), signal.SIGKILL)
     code = launcher.wait(timeout=30)
