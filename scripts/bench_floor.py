@@ -70,9 +70,9 @@ def floor_member(
     scenario = default_scenario(robots)
     neighbors = scenario.neighbors[robot]
     keys = KeySpace(run_id)
-    listen, connect = ([endpoint], []) if robot == 0 else ([], [endpoint])
     own = unix_socket_endpoint(links, f"robot-{robot}") if links is not None else None
-    listen = [own] if own is not None else listen
+    listen = [own] if own is not None else [endpoint] if robot == 0 else []
+    connect = [] if robot == 0 else [endpoint]
     stop = StopFlag().install()
     inbox, presence = Inbox(), Presence(keys)
     deadline = time.perf_counter() + 60.0

@@ -61,14 +61,14 @@ class Network:
     credentials: Path | None = None  # a prepared run's folder: each child gets its member's
     zenoh_config: Path | None = None  # the user's Zenoh file, passed to every child
     router_listen: str | None = None  # a secure router the launcher starts (tls/HOST:PORT)
-    unix_links: bool = False  # a loopback mesh: the agents link to each other by Unix sockets
 
     def agent_argv(self, robot: int, folder: Path) -> list[str]:
         """Robot `robot`'s agent's network options; in a loopback mesh it listens on a Unix
         socket in the run's private `folder` (docs/decisions.md, "Agents linked by Unix
         sockets"), or on a free loopback port when that path is too long."""
         out = [*self.agent, *self.member_argv(robot_member(robot))]
-        link = unix_socket_endpoint(folder, f"robot-{robot}") if self.unix_links else None
+        loopback_mesh = self.mode == "peer" and is_loopback(self.endpoint)
+        link = unix_socket_endpoint(folder, f"robot-{robot}") if loopback_mesh else None
         return out + (["--listen", link] if link is not None else [])
 
     def member_argv(self, member: str) -> list[str]:
@@ -120,16 +120,7 @@ class Network:
             ep = check_endpoint(args.connect)
             return cls(("--connect", ep), ("--connect", ep), "client", ep, lease_s, None, zcfg)
         ep = check_endpoint(args.listen or f"tcp/127.0.0.1:{free_port()}")
-        return cls(
-            ("--listen", ep),
-            ("--peer", ep),
-            "peer",
-            ep,
-            lease_s,
-            None,
-            zcfg,
-            unix_links=is_loopback(ep),
-        )
+        return cls(("--listen", ep), ("--peer", ep), "peer", ep, lease_s, None, zcfg)
 
     @classmethod
     def secure_router(
