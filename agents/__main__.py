@@ -15,6 +15,7 @@ from world.runtime.cli import (
     setup_logging,
 )
 from world.runtime.codec import WireError
+from world.runtime.cores import parse_cpus, run_on
 from world.runtime.keys import KeySpace
 from world.runtime.session import DEFAULT_ENDPOINT, StopFlag
 
@@ -28,6 +29,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--run-id", required=True, help="the run's id (its key space)")
     parser.add_argument("--robot", type=int, required=True, help="this robot's index (0-based)")
+    parser.add_argument(
+        "--cpus",
+        metavar="LIST",
+        help="run only on these CPUs, as taskset writes them (e.g. 1 or 0,2-3); the launcher "
+        "gives each agent one core, neighbours together, when agents outnumber the cores",
+    )
     add_startup_timeout_argument(parser)
     add_version_argument(parser)
     add_session_arguments(parser, listen_default=None, peer_default=DEFAULT_ENDPOINT)
@@ -41,6 +48,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.robot < 0:
             raise WireError(f"--robot: must be >= 0, got {args.robot}")
         check_startup_timeout(args.startup_timeout)
+        cpus = parse_cpus(args.cpus) if args.cpus is not None else None
         keys = KeySpace(args.run_id, args.prefix)
         config = config_from_args(
             args,
@@ -52,6 +60,8 @@ def main(argv: list[str] | None = None) -> int:
     except WireError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    if cpus is not None:  # before Zenoh starts its threads: they inherit it
+        run_on(cpus)
     from agents.runtime.agent import run_agent  # after the checks: bad input fails fast
 
     stop = StopFlag().install()

@@ -32,6 +32,7 @@ from world.model.record import RunRecord
 from world.model.scenario import Scenario
 from world.model.scenario_file import default_scenario, with_overrides
 from world.runtime.codec import WireError
+from world.runtime.cores import PIN_CHOICES, pins_agents
 from world.runtime.host_cpu import describe_shares, step_shares_percent, usable_cores
 from world.runtime.keys import KeySpace, new_run_id
 from world.runtime.session import CONNECT_RETRY, Presence, session_config
@@ -53,11 +54,14 @@ def exchange_rounds(scenario: Scenario) -> int:
     return scenario.step_count * (scenario.ccpso.generations + 1)
 
 
-def distributed_run(duration_s: float, scenario: Scenario, out: Path) -> dict[str, float]:
+def distributed_run(
+    duration_s: float, scenario: Scenario, out: Path, *, pin: str = "auto"
+) -> dict[str, float]:
     """Launch the paper's scenario for duration_s over Zenoh and time it from here."""
     keys = KeySpace(new_run_id())
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     argv = ["--duration", f"{duration_s!r}", "--out", str(out), "--listen", endpoint]
+    argv += ["--pin", pin]
     spawned = time.perf_counter()
     launcher = subprocess.Popen(
         [sys.executable, "-m", "scripts.launch", *argv, "--run-id", keys.run_id],
@@ -115,16 +119,18 @@ def distributed_run(duration_s: float, scenario: Scenario, out: Path) -> dict[st
 
 
 def bench_distributed(
-    duration_s: float = 100.0, floor_rounds: int = FLOOR_ROUNDS
+    duration_s: float = 100.0, floor_rounds: int = FLOOR_ROUNDS, *, pin: str = "auto"
 ) -> dict[str, float]:
     """Distributed and in-process wall times of the paper's scenario, their ratio, and the
-    bound the exchange's floor sets."""
+    bound the exchange's floor sets. pin: the launcher's --pin (the floor's members pinned
+    when the agents are)."""
     scenario = with_overrides(default_scenario(), duration_s=duration_s)
     load_before = os.getloadavg()[0]
     with tempfile.TemporaryDirectory() as tmp:
-        distributed = distributed_run(duration_s, scenario, Path(tmp) / "run.npz")
+        distributed = distributed_run(duration_s, scenario, Path(tmp) / "run.npz", pin=pin)
     inprocess_s = inprocess_wall_s(scenario)
-    floor_round_ms = floor(scenario.robot_count, floor_rounds)["round_ms"]
+    pinned = pins_agents(pin, mode="lockstep", peer_mesh=True)
+    floor_round_ms = floor(scenario.robot_count, floor_rounds, pin_members=pinned)["round_ms"]
     floor_s = floor_round_ms * exchange_rounds(scenario) / 1e3
     cores = min(usable_cores(), scenario.robot_count)
     bound_s = floor_s + inprocess_s / cores
@@ -154,6 +160,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--duration", type=float, default=100.0, help="simulated seconds (default: %(default)s)"
     )
+    parser.add_argument(
+        "--pin",
+        choices=PIN_CHOICES,
+        default="auto",
+        help="the launcher's --pin (default: %(default)s, which leaves lockstep agents unpinned)",
+    )
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     return parser
 
@@ -162,7 +174,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     check_duration(args.duration)
     try:
-        results = bench_distributed(args.duration)
+        results = bench_distributed(args.duration, pin=args.pin)
     except RuntimeError as exc:  # a run that failed is reported, not a traceback
         print(f"error: {exc}", file=sys.stderr)
         return 1

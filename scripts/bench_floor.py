@@ -37,6 +37,14 @@ from agents.runtime.agent import batch_scheduling, lower_priority
 from agents.runtime.trace import RECEIPT_FIELDS, ROUND_FIELDS, TRACE_ENV
 from scripts.network import free_port
 from world.model.scenario_file import default_scenario, with_overrides
+from world.runtime.cores import (
+    PIN_CHOICES,
+    agent_cores,
+    parse_cpus,
+    pins_agents,
+    run_on,
+    usable_cpus,
+)
 from world.runtime.keys import KeySpace, new_run_id
 from world.runtime.session import (
     Inbox,
@@ -62,10 +70,14 @@ def floor_member(
     *,
     batch: bool = False,
     links: Path | None = None,
+    cpus: set[int] | None = None,
 ) -> dict:
     """One floor process: `rounds` exchanges with its ring neighbours; its round times.
     Member 0 listens on `endpoint`, the others connect to it; with `links`, each listens on its
-    Unix socket there, as the launcher's agents do."""
+    Unix socket there, as the launcher's agents do; with `cpus`, it runs there only, as an
+    agent given --cpus does."""
+    if cpus is not None:
+        run_on(cpus)
     lower_priority()
     scenario = default_scenario(robots)
     neighbors = scenario.neighbors[robot]
@@ -130,9 +142,13 @@ def floor_member(
     return {"wall_s": wall_s, "round_ms_median": float(np.median(times) * 1e3)}
 
 
-def floor(robots: int, rounds: int, *, batch: bool = False) -> dict[str, float]:
-    """The floor of `robots` processes: the wall time per round, mean over the members."""
+def floor(
+    robots: int, rounds: int, *, batch: bool = False, pin_members: bool = False
+) -> dict[str, float]:
+    """The floor of `robots` processes: the wall time per round, mean over the members.
+    pin_members: on the cores the launcher would give its agents (agent_cores)."""
     run_id = new_run_id()
+    cores = agent_cores(robots, usable_cpus()) if pin_members else [None] * robots
     with run_folder("floor") as links:
         # Linked as the launcher's agents are: by Unix sockets when their paths fit.
         endpoint = unix_socket_endpoint(links, "robot-0")
@@ -145,6 +161,7 @@ def floor(robots: int, rounds: int, *, batch: bool = False) -> dict[str, float]:
                     *("--robots", str(robots), "--rounds", str(rounds)),
                     *("--run-id", run_id, "--endpoint", endpoint, *unix),
                     *(("--batch",) if batch else ()),
+                    *(("--cpus", str(cores[j])) if cores[j] is not None else ()),
                 ],
                 env=child_environment(),
                 stdout=subprocess.PIPE,
@@ -161,7 +178,9 @@ def floor(robots: int, rounds: int, *, batch: bool = False) -> dict[str, float]:
     }
 
 
-def traced_run(robots: int, duration_s: float, folder: Path) -> dict[str, float]:
+def traced_run(
+    robots: int, duration_s: float, folder: Path, *, pin: str = "auto"
+) -> dict[str, float]:
     """The real lockstep run with every agent tracing its rounds into `folder`."""
     start = time.perf_counter()
     done = subprocess.run(
@@ -169,6 +188,7 @@ def traced_run(robots: int, duration_s: float, folder: Path) -> dict[str, float]
             *(sys.executable, "-m", "scripts.launch", "--robots", str(robots)),
             *("--duration", repr(duration_s), "--out", str(folder / "run.npz"), "--no-save"),
             *("--listen", f"tcp/127.0.0.1:{free_port()}"),
+            *("--pin", pin),
         ],
         env=child_environment(**{TRACE_ENV: str(folder)}),
         stdout=subprocess.DEVNULL,
@@ -236,12 +256,20 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--batch", action="store_true", help="floor processes SCHED_BATCH, as in real time"
     )
+    parser.add_argument(
+        "--pin",
+        choices=PIN_CHOICES,
+        default="auto",
+        help="the traced run's --pin, and the floor's members pinned as its agents are "
+        "(default: %(default)s, which leaves lockstep agents unpinned)",
+    )
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     # A floor process (started by this benchmark, not by hand).
     parser.add_argument("--member", type=int, help=argparse.SUPPRESS)
     parser.add_argument("--run-id", help=argparse.SUPPRESS)
     parser.add_argument("--endpoint", help=argparse.SUPPRESS)
     parser.add_argument("--links", type=Path, help=argparse.SUPPRESS)
+    parser.add_argument("--cpus", help=argparse.SUPPRESS)
     return parser
 
 
@@ -256,16 +284,18 @@ def main(argv: list[str] | None = None) -> int:
             args.rounds,
             batch=args.batch,
             links=args.links,
+            cpus=parse_cpus(args.cpus) if args.cpus is not None else None,
         )
         print(json.dumps(out))
         return 0
     with_overrides(default_scenario(args.robots), duration_s=args.duration)  # checks the values
     results: dict[str, float] = {"robots": args.robots, "floor_rounds": args.rounds}
-    measured = floor(args.robots, args.rounds, batch=args.batch)
+    pinned = pins_agents(args.pin, mode="lockstep", peer_mesh=True)
+    measured = floor(args.robots, args.rounds, batch=args.batch, pin_members=pinned)
     results.update({f"floor_{k}": v for k, v in measured.items()})
     if not args.floor_only:
         with tempfile.TemporaryDirectory() as tmp:
-            results.update(traced_run(args.robots, args.duration, Path(tmp)))
+            results.update(traced_run(args.robots, args.duration, Path(tmp), pin=args.pin))
             real = decompose(Path(tmp), args.robots)
         base = results["floor_round_ms"]
         for name, value in real.items():

@@ -38,6 +38,7 @@ from scripts.cli import check_duration, find_child
 from world.model.record import RunRecord
 from world.runtime.cli import check_lease, fail
 from world.runtime.codec import WireError
+from world.runtime.cores import PIN_CHOICES
 from world.runtime.host_cpu import step_shares_percent
 from world.runtime.session import check_endpoint
 from world.runtime.spawn import child_environment
@@ -50,6 +51,7 @@ def run(
     router: str | None,
     *,
     refine: bool = True,
+    pin: str = "auto",
 ) -> dict[str, Any]:
     """One realtime run of the default `robots`-robot scenario; its figures, or why it failed."""
     with tempfile.TemporaryDirectory() as tmp:
@@ -60,6 +62,7 @@ def run(
             argv += ["--router", router]
         if not refine:
             argv.append("--no-refine")
+        argv += ["--pin", pin]
         env = child_environment()
         start = time.perf_counter()
         try:
@@ -188,6 +191,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--no-refine", action="store_true", help="agents end each step at their report"
     )
+    parser.add_argument(
+        "--pin", choices=PIN_CHOICES, default="auto", help="the launcher's --pin (default: auto)"
+    )
     return parser
 
 
@@ -197,9 +203,14 @@ def main(argv: list[str] | None = None) -> int:
     if args.lease is not None:
         print(json.dumps(frozen_agent(args.lease, args.timeout)), flush=True)
         return 0
+
+    def measure(robots: int) -> dict[str, Any]:
+        refine = not args.no_refine
+        return run(robots, args.duration, args.timeout, args.router, refine=refine, pin=args.pin)
+
     largest = 0
     for robots in range(1, args.search_max + 1):
-        result = run(robots, args.duration, args.timeout, args.router, refine=not args.no_refine)
+        result = measure(robots)
         print(json.dumps(result), flush=True)
         if not meets_full_rate(result):
             break
@@ -207,7 +218,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.search_max:
         print(json.dumps({"largest_count_full_generations_every_deadline": largest}), flush=True)
     for robots in args.counts:
-        result = run(robots, args.duration, args.timeout, args.router, refine=not args.no_refine)
+        result = measure(robots)
         print(json.dumps(result), flush=True)
     return 0
 

@@ -32,6 +32,7 @@ from world.model.record import RunRecord
 from world.model.scenario import Scenario
 from world.runtime.cli import EXIT_FAILED, EXIT_OK, EXIT_STOPPED
 from world.runtime.codec import WireError
+from world.runtime.cores import agent_cores, describe_cores, pins_agents, usable_cpus
 from world.runtime.host_cpu import read_process_cpu_s
 from world.runtime.keys import KeySpace
 from world.runtime.members import (
@@ -233,8 +234,11 @@ def run_distributed(
     restart: bool = False,
     viz: VizOptions | None = None,
     mode: str = "lockstep",
+    pin: str = "auto",
 ) -> int:
-    """Start the run's processes, watch them to the end, stop them; the exit code."""
+    """Start the run's processes, watch them to the end, stop them; the exit code.
+    pin: --pin (pins_agents): each agent on one core, neighbours together, when agents
+    outnumber the cores."""
     compile_kernels(scenario)
     stop = StopFlag().install()
     children = Children()
@@ -254,12 +258,22 @@ def run_distributed(
         children.start("world", "world", world, quiet=True)
         if recording:
             logger = _start_logger(viz, keys, network, scenario_file, children.env)
-        for j in range(scenario.robot_count):
+        cores: list[int | None] = [None] * scenario.robot_count
+        if pins_agents(pin, mode=mode, peer_mesh=network.mode == "peer"):
+            cores = agent_cores(scenario.robot_count, usable_cpus())
+        for j, core in enumerate(cores):
             agent = [*common, "--robot", str(j), *(agent_options or [])]
             agent += network.agent_argv(j, tmp)
+            agent += ["--cpus", str(core)] if core is not None else []
             children.fork_agent(f"agent {j}", agent)
         supervisor = Supervisor(
-            scenario, keys, children, stop, startup_timeout_s=startup_timeout_s, restart=restart
+            scenario,
+            keys,
+            children,
+            stop,
+            startup_timeout_s=startup_timeout_s,
+            restart=restart,
+            cores=describe_cores(cores),
         )
         try:
             return supervisor.watch(network, out, mode)
@@ -324,9 +338,11 @@ class Supervisor:
         *,
         startup_timeout_s: float,
         restart: bool,
+        cores: str | None = None,
     ) -> None:
         self.scenario, self.keys, self.children, self.stop = scenario, keys, children, stop
         self.startup_timeout_s, self.restart = startup_timeout_s, restart
+        self.cores = cores  # which agents run on which core, for the summary
         self.start = time.perf_counter()
         self.deadline = self.start + startup_timeout_s
         self.lost: dict[str, str] = {}  # agents that died during the run, and how
@@ -504,6 +520,7 @@ class Supervisor:
                 startup_s=ready_at - self.start,
                 restarts=self.restarts,
                 memory=describe_footprints(self.agent_memory),
+                cores=self.cores,
                 agents_cpu=self.agents_cpu,
             )
         )

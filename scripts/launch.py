@@ -39,6 +39,7 @@ from world.runtime.cli import (
     fail,
 )
 from world.runtime.codec import WireError
+from world.runtime.cores import PIN_CHOICES
 from world.runtime.keys import DEFAULT_PREFIX, KeySpace, new_run_id
 from world.runtime.options import add_run_option_arguments, run_options_from_args
 from world.runtime.served import check_served_size
@@ -110,6 +111,14 @@ def build_parser() -> argparse.ArgumentParser:
         "--restart",
         action="store_true",
         help="restart an agent that dies; it rejoins at the world's current step",
+    )
+    group.add_argument(
+        "--pin",
+        choices=PIN_CHOICES,
+        default="auto",
+        help="when agents outnumber the cores, run each on one core, neighbours together: "
+        "auto (default) in a real-time run whose agents link directly (no router), always, "
+        "or never (the OS places them)",
     )
     faults = parser.add_argument_group("fault injection (override the scenario's [faults])")
     faults.add_argument("--drop-best", type=float, metavar="FRACTION", help="drop_best_fraction")
@@ -189,6 +198,7 @@ def main(argv: list[str] | None = None) -> int:
             restart=args.restart,
             viz=viz,
             mode=options.mode,
+            pin=args.pin,
         )
 
 

@@ -32,6 +32,7 @@ def summary(
     startup_s: float | None = None,
     restarts: int = 0,
     memory: str | None = None,
+    cores: str | None = None,
     agents_cpu: tuple[float, int] | None = None,
 ) -> str:
     """The summary's lines for a run of `mode` ("lockstep", "realtime" or "inproc").
@@ -42,6 +43,8 @@ def summary(
         lines.append(f"startup       {startup_s:.2f} s until every process was ready")
     if memory is not None:
         lines.append(f"memory        {memory}, when every process was ready")
+    if cores is not None:
+        lines.append(f"cores         {cores} (--pin never: wherever the OS puts them)")
     if agents_cpu is not None:
         lines += agents_cpu_lines(scenario, record, *agents_cpu, realtime=mode == "realtime")
     if mode == "realtime":

@@ -43,6 +43,13 @@ def test_launcher_flags(processes: Processes, args: list[str], message: str) -> 
     assert message in one_error_line(processes, "-m", "scripts.launch", *args)
 
 
+def test_an_agent_given_a_cpu_it_may_not_use_says_so(processes: Processes) -> None:
+    line = one_error_line(
+        processes, "-m", "agents", "--run-id", "r", "--robot", "0", "--cpus", "100000"
+    )
+    assert "--cpus: CPU 100000 is not one this process may use" in line
+
+
 def test_a_run_too_big_for_the_memory_is_refused_before_it_starts(
     processes: Processes, tmp_path: Path
 ) -> None:

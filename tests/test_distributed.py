@@ -32,6 +32,7 @@ from agents.inprocess import run_inprocess
 from world.model.record import RunRecord
 from world.model.scenario import Scenario
 from world.model.scenario_file import load_scenario, with_overrides
+from world.runtime.cores import agent_cores, usable_cpus
 from world.runtime.session import UNIX_SOCKET
 from world.runtime.spawn import remove_orphaned_folders
 
@@ -271,6 +272,31 @@ def test_the_agents_of_a_loopback_mesh_link_by_unix_sockets_in_the_runs_private_
     assert launcher.wait(timeout=30) == 130
     stderr.thread.join(timeout=5)
     assert not folder.exists()
+
+
+def test_pinned_agents_outnumbering_the_cores_each_run_on_one_core_every_thread(
+    tmp_path: Path, scenario_file: ScenarioFile, processes: Processes
+) -> None:
+    cpus = usable_cpus()[:2]
+    if len(cpus) < 2:
+        pytest.skip("one CPU: there is nothing to place")
+    own = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, cpus)  # the launcher inherits two cores: three agents outnumber them
+    try:
+        launcher, stderr = launched_to_step_2(tmp_path, scenario_file, processes, "--pin", "always")
+    finally:
+        os.sched_setaffinity(0, own)
+    expected = agent_cores(3, cpus)
+    assert expected == [cpus[0], cpus[1], None]
+    for j, core in enumerate(expected):
+        agent = child_pid(launcher.pid, "--robot\x00" + str(j) + "\x00")
+        threads = [int(t) for t in os.listdir(f"/proc/{agent}/task")]
+        assert len(threads) > 2  # Zenoh's threads too, started after the pin
+        allowed = {frozenset(os.sched_getaffinity(t)) for t in threads}
+        assert allowed == {frozenset([core] if core is not None else cpus)}, (j, allowed)
+    launcher.send_signal(signal.SIGINT)
+    assert launcher.wait(timeout=30) == 130
+    stderr.thread.join(timeout=5)
 
 
 def test_a_sigkilled_launchers_folder_is_removed_by_the_next_launch(
