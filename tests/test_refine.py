@@ -266,6 +266,29 @@ def test_an_agent_refines_only_after_its_first_step_and_while_the_tick_is_ahead(
     assert not clock.can_refine()
 
 
+def test_refinement_is_paced_by_its_own_generations_not_the_searchs_slowest() -> None:
+    """The search's slowest generation (a round that waited for a neighbour) decides whether an
+    agent starts refining; how near the tick it goes on is its own generations' pace, at least
+    the search's median generation."""
+    clock = GenerationClock()
+    now = time.perf_counter()
+    clock.begin(now + 1.0, tick=now + 1.03)
+    clock.reported()
+    clock.begin(now + 1.0, tick=now + 1.03)
+    clock.searched_s, clock.slowest_s, clock.finish_s = [0.002] * 9 + [0.5], 0.5, 0.001
+    assert clock.can_refine()  # 1.5 x 0.5 s and the finish fit before the tick
+    clock.resume()
+    assert clock.refine_pace_s() == 0.002
+    assert not clock.stop_refining(10)
+    exchange = clock.timed(lambda number, plans: plans)
+    clock.last -= 0.1  # a refinement generation that took 0.1 s
+    exchange(11, np.zeros((1, 10, 2)))
+    assert clock.refine_pace_s() == pytest.approx(0.1, abs=0.05)
+    assert clock.slowest_s == 0.5 and len(clock.searched_s) == 10  # the search's stay as they were
+    clock.begin(now + 1.0, tick=now + 1.03)  # the next step starts afresh
+    assert not clock.refining and clock.searched_s == [] and clock.refine_pace_s() == 0.0
+
+
 def test_two_final_reports_of_one_step_fail_a_lockstep_run_and_are_dropped_in_realtime() -> None:
     lockstep = World(default_scenario(ROBOTS), KeySpace(new_run_id()), StopFlag())
     lockstep.running = True

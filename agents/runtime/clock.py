@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import statistics
 import time
 
 import numpy as np
@@ -20,8 +21,9 @@ FINISH_WINDOW = 5  # steps over which the time to finish a step is remembered
 class GenerationClock:
     """The anytime stop: no generation starts that would not end, and leave time to finish the
     step, before the deadline. A generation's cost is the slowest of the step so far, with a
-    safety factor; finishing (the final evaluation, encoding and sending the report) is the
-    slowest of the last steps' finishes, which on a crowded machine is several milliseconds."""
+    safety factor (in refinement, its own pace: refine_pace_s); finishing (the final
+    evaluation, encoding and sending the report) is the slowest of the last steps' finishes,
+    which on a crowded machine is several milliseconds."""
 
     def __init__(self, finish_s: float = 0.0) -> None:
         self.deadline: float | None = None
@@ -31,6 +33,10 @@ class GenerationClock:
         self.last = 0.0
         self.slowest_s = 0.0
         self.stopped_at: float | None = None
+        self.searched_s: list[float] = []  # the step's generations before its report, seconds
+        self.refining = False
+        self.typical_s = 0.0  # the median of searched_s, once refinement begins
+        self.refine_slowest_s = 0.0  # the slowest refinement generation so far
 
     def begin(self, deadline: float | None, *, tick: float | None = None) -> None:
         """A step begins: its deadline, and the world's tick that ends it."""
@@ -39,13 +45,21 @@ class GenerationClock:
         self.last = time.perf_counter()
         self.slowest_s = 0.0
         self.stopped_at = None
+        self.searched_s = []
+        self.refining = False
+        self.refine_slowest_s = 0.0
 
     def timed(self, exchange: Exchange) -> Exchange:
         def timed_exchange(number: int, plans: np.ndarray) -> np.ndarray:
             out = exchange(number, plans)
             now = time.perf_counter()
             if number > 0:
-                self.slowest_s = max(self.slowest_s, now - self.last)
+                spent_s = now - self.last
+                if self.refining:
+                    self.refine_slowest_s = max(self.refine_slowest_s, spent_s)
+                else:
+                    self.slowest_s = max(self.slowest_s, spent_s)
+                    self.searched_s.append(spent_s)
             self.last = now
             return out
 
@@ -74,17 +88,37 @@ class GenerationClock:
     def can_refine(self) -> bool:
         """Time for one more generation, and a final report, before the tick, in a step after
         the agent's first: in its first no finish has been timed yet, for it or for the others
-        (docs/decisions.md, "Refinement after the report")."""
-        return bool(self._finishes) and not self.stop_refining(0)
+        (docs/decisions.md, "Refinement after the report"). A generation here is the step's
+        slowest: fewer agents refine than refinement's own pace would let, so that those still
+        before their reports keep their share of the cores."""
+        if self.tick is None or not self._finishes:
+            return False
+        spare_s = GENERATION_SAFETY * self.slowest_s + self.finish_s + REFINE_MARGIN_S
+        return time.perf_counter() + spare_s <= self.tick
 
     def resume(self) -> None:
         """Refinement begins: the first generation's time counts from now, not from the stop."""
+        self.typical_s = self._typical_s()
+        self.refining = True
         self.last = time.perf_counter()
+
+    def _typical_s(self) -> float:
+        """The step's median generation before its report (its slowest, when none was timed)."""
+        return statistics.median(self.searched_s) if self.searched_s else self.slowest_s
+
+    def refine_pace_s(self) -> float:
+        """What a refinement generation is taken to cost: the slowest one so far, at least the
+        step's median generation; not the search's slowest (a round that waited for a
+        neighbour, or a preemption). A final report too late costs only the generations behind
+        it: the first report stands (docs/decisions.md, "Refinement paced by its own
+        generations")."""
+        typical_s = self.typical_s if self.refining else self._typical_s()
+        return max(self.refine_slowest_s, typical_s)
 
     def stop_refining(self, generation: int) -> bool:
         if self.tick is None:
             return True
-        spare_s = GENERATION_SAFETY * self.slowest_s + self.finish_s + REFINE_MARGIN_S
+        spare_s = GENERATION_SAFETY * self.refine_pace_s() + self.finish_s + REFINE_MARGIN_S
         return time.perf_counter() + spare_s > self.tick
 
     def reported(self) -> None:
