@@ -36,6 +36,7 @@ from world.model.convergence import THRESHOLD
 from world.model.record import RunRecord
 from world.model.scenario_file import default_scenario
 from world.runtime.options import DEFAULT_MAX_LAG, POLISH_MAX_LAG
+from world.runtime.process import LEAD_IN_PERIODS
 from world.runtime.session import RunFailedError, freeze_heap
 from world.runtime.wire import encode_best, encode_state
 
@@ -97,10 +98,10 @@ def test_realtime_paper_scenario_meets_its_deadlines(tmp_path: Path, processes: 
     assert (gens >= 1).all() and record.repaired.mean() > 0.5
     # Each applied report's arrival before the tick it was due at, as the world timed it (one
     # stamped after it is late, even if the world found it queued); step 0's states went out
-    # a lead-in of one period before its tick.
+    # a lead-in of two periods before its tick.
     slack = record.input_slack_s
     due_s = np.full((len(slack), 1), DT_S)
-    due_s[0] = 2 * DT_S
+    due_s[0] = (1 + LEAD_IN_PERIODS) * DT_S
     timed = (slack >= 0) & (slack < due_s)
     assert (timed | missed).all(), np.argwhere(~(timed | missed))
 

@@ -39,7 +39,7 @@ class RunOptions:
     mode: "lockstep" (the world applies a step when every live robot has reported; agents run
     all L generations in rounds that wait) or "realtime" (the world ticks every dt; agents
     stop margin_s before the tick); lead_in_s: realtime, how long before step 0's tick its
-    states go out (None: one period); round_budget_s: the longest a round waits for a
+    states go out (None: two periods); round_budget_s: the longest a round waits for a
     neighbour's best (None: DEFAULT_ROUND_BUDGET_S in realtime or with faults, else while the
     neighbour is alive); max_lag: realtime, how many generations a neighbour's newest best may
     lag before a round waits for it (None: DEFAULT_MAX_LAG; in the polished last generations
@@ -129,7 +129,7 @@ def add_run_option_arguments(parser: argparse.ArgumentParser | Any) -> None:
         type=float,
         metavar="SECONDS",
         help="realtime: step 0's states go out this long before its tick, while the robots "
-        f"stand still (default: one control period; at most {MAX_LEAD_IN_S:g})",
+        f"stand still (default: two control periods; at most {MAX_LEAD_IN_S:g})",
     )
     parser.add_argument(
         "--margin",

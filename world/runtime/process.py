@@ -4,8 +4,8 @@ Each step the world publishes every robot's state at t_k with the step's roster 
 whose `ready` token it holds), collects the roster's reports, advances the plant by dt and
 publishes the step's telemetry. lockstep: it waits until every roster robot that is still alive
 has reported, at most a step timeout (then it fails the run). realtime: the world ticks at t0 +
-k dt on the wall clock; step k's states go out at its tick (step 0's a lead-in, default one
-period, before it, while the robots stand still and their controllers make the first plan) and
+k dt on the wall clock; step k's states go out at its tick (step 0's a lead-in, default two
+periods, before it, while the robots stand still and their controllers make the first plan) and
 its reports must arrive before t0 + (k + 1) dt. An agent that reports at its safe stop and goes
 on refining marks that report not final, and its final one, if in by then, replaces it. A robot
 without a report (dead, frozen, late, or outside the roster) follows the tail of its last plan,
@@ -58,6 +58,9 @@ LEAVE_TIMEOUT_S = 5.0
 # hold the run for good).
 DEFAULT_STEP_TIMEOUT_S = 30.0
 STEP_TIMEOUT_FACTOR = 10.0
+# Real time: step 0's states go out this many periods before its tick by default; its agents
+# start cold, all at once (docs/decisions.md, "A lead-in of two periods before step 0").
+LEAD_IN_PERIODS = 2
 
 
 class World:
@@ -91,8 +94,8 @@ class World:
         self.mode = self.options.mode
         lead_in_s = self.options.lead_in_s
         self.wait_viz_s, self.wait_launcher_s = wait_viz_s, wait_launcher_s
-        # realtime: step 0's states go out this long before its tick (None: one period)
-        self.lead_in_s = scenario.run.dt_s if lead_in_s is None else lead_in_s
+        # realtime: step 0's states go out this long before its tick (None: LEAD_IN_PERIODS)
+        self.lead_in_s = LEAD_IN_PERIODS * scenario.run.dt_s if lead_in_s is None else lead_in_s
         self.scenario = scenario
         self.keys = keys
         self.stop = stop
