@@ -37,9 +37,11 @@ def test_the_summary_names_each_block_and_the_floating_agents() -> None:
 
 def test_a_cpu_list_is_read_as_taskset_writes_it() -> None:
     cpus = usable_cpus()
-    first, last = cpus[0], cpus[-1]
+    first = last = cpus[0]
+    while last + 1 in cpus:  # the first run of consecutive usable CPUs
+        last += 1
     assert parse_cpus(str(first)) == {first}
-    assert parse_cpus(f"{first}-{last}") >= {first, last}
+    assert parse_cpus(f"{first}-{last}") == set(range(first, last + 1))
     assert parse_cpus(",".join(map(str, cpus))) == set(cpus)
 
 

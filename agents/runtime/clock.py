@@ -91,10 +91,7 @@ class GenerationClock:
         (docs/decisions.md, "Refinement after the report"). A generation here is the step's
         slowest: fewer agents refine than refinement's own pace would let, so that those still
         before their reports keep their share of the cores."""
-        if self.tick is None or not self._finishes:
-            return False
-        spare_s = GENERATION_SAFETY * self.slowest_s + self.finish_s + REFINE_MARGIN_S
-        return time.perf_counter() + spare_s <= self.tick
+        return bool(self._finishes) and self._fits_before_tick(self.slowest_s)
 
     def resume(self) -> None:
         """Refinement begins: the first generation's time counts from now, not from the stop."""
@@ -116,10 +113,15 @@ class GenerationClock:
         return max(self.refine_slowest_s, typical_s)
 
     def stop_refining(self, generation: int) -> bool:
+        return not self._fits_before_tick(self.refine_pace_s())
+
+    def _fits_before_tick(self, generation_s: float) -> bool:
+        """A generation of generation_s (with the safety factor), the finish and
+        REFINE_MARGIN_S, all before the tick."""
         if self.tick is None:
-            return True
-        spare_s = GENERATION_SAFETY * self.refine_pace_s() + self.finish_s + REFINE_MARGIN_S
-        return time.perf_counter() + spare_s > self.tick
+            return False
+        spare_s = GENERATION_SAFETY * generation_s + self.finish_s + REFINE_MARGIN_S
+        return time.perf_counter() + spare_s <= self.tick
 
     def reported(self) -> None:
         """The step's report is sent: learn how long finishing took (last FINISH_WINDOW)."""
