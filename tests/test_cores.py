@@ -3,11 +3,25 @@
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
 
 import pytest
 
 from world.runtime.codec import WireError
 from world.runtime.cores import agent_cores, describe_cores, parse_cpus, pins_agents, usable_cpus
+
+# A fresh process (a restarted agent) whose threads run before it pins itself: numpy's BLAS
+# pool starts at import. Prints each thread's CPUs after run_on.
+PINNED_AFTER_IMPORTS = """
+import os, sys, threading, time
+import numpy
+from world.runtime.cores import run_on
+threading.Thread(target=time.sleep, args=(5,), daemon=True).start()
+run_on({int(sys.argv[1])})
+threading.Thread(target=time.sleep, args=(5,), daemon=True).start()
+print(sorted({tuple(sorted(os.sched_getaffinity(int(t)))) for t in os.listdir("/proc/self/task")}))
+"""
 
 
 def test_agents_outnumbering_the_cores_run_in_equal_blocks_of_neighbours_the_rest_float() -> None:
@@ -28,6 +42,18 @@ def test_by_default_only_a_real_time_peer_mesh_is_pinned() -> None:
     assert not pins_agents("auto", mode="lockstep", peer_mesh=True)
     assert pins_agents("always", mode="lockstep", peer_mesh=False)
     assert not pins_agents("never", mode="realtime", peer_mesh=True)
+
+
+def test_a_pinned_process_has_every_thread_on_its_cpu_those_started_before_too() -> None:
+    cpu = usable_cpus()[-1]
+    done = subprocess.run(
+        [sys.executable, "-c", PINNED_AFTER_IMPORTS, str(cpu)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=True,
+    )
+    assert done.stdout.strip() == str([(cpu,)])
 
 
 def test_the_summary_names_each_block_and_the_floating_agents() -> None:

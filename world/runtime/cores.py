@@ -7,6 +7,7 @@ pinned to cores in blocks of neighbours").
 
 from __future__ import annotations
 
+import contextlib
 import os
 
 from world.runtime.codec import WireError
@@ -82,6 +83,11 @@ def parse_cpus(text: str, option: str = "--cpus") -> set[int]:
 
 
 def run_on(cpus: set[int]) -> None:
-    """This thread, and every thread it starts from now on, on `cpus` only (Linux)."""
-    if hasattr(os, "sched_setaffinity"):
-        os.sched_setaffinity(0, cpus)
+    """Every thread of this process on `cpus` only, and so every thread they start from now on
+    (Linux). Those already running count too: numpy's BLAS starts its pool at import."""
+    if not hasattr(os, "sched_setaffinity"):
+        return
+    tasks = os.listdir("/proc/self/task") if os.path.isdir("/proc/self/task") else ["0"]
+    for task in tasks:
+        with contextlib.suppress(ProcessLookupError):  # a thread that has ended meanwhile
+            os.sched_setaffinity(int(task), cpus)
