@@ -1,8 +1,8 @@
-"""Which CPUs a run's agents use: neighbours together on one core, set before any thread starts.
+"""Which CPUs a run's agents use: neighbours together on one core, set on every agent thread.
 
-More agents than cores keep every core busy with several agents; one pinned to a core keeps its
-caches and is woken without a wake-up crossing cores (docs/decisions.md, "Real-time agents
-pinned to cores in blocks of neighbours").
+More agents than cores keep every core busy with several agents; one pinned to a core, by our
+reading, keeps its caches and most of its wake-ups on that core (docs/decisions.md, "Real-time
+agents pinned to cores in blocks of neighbours").
 """
 
 from __future__ import annotations
