@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import collections
 import statistics
 import time
 
@@ -16,6 +17,28 @@ GENERATION_SAFETY = 1.5
 # world by its tick; one that is not is ignored (the first one was applied).
 REFINE_MARGIN_S = 0.005
 FINISH_WINDOW = 5  # steps over which the time to finish a step is remembered
+# Steps over which the world's tick schedule is read from the states' arrivals (the fastest
+# delivery among them); a window, not the whole run, so that two hosts' clocks drifting apart
+# do not matter.
+TICK_WINDOW = 10
+
+
+class TickSchedule:
+    """The world's ticks on this agent's clock. The world ticks at t0 + k dt; a state of step k
+    says how long after its tick it left, so its arrival less that is the tick as seen here,
+    late by the state's delivery (milliseconds, tens of them on a crowded machine). Each such
+    sighting gives t0, late by its own delivery; the earliest of the last TICK_WINDOW is the
+    best, and never earlier than the true one (docs/decisions.md, "Deadlines from the world's
+    schedule")."""
+
+    def __init__(self, dt_s: float, window: int = TICK_WINDOW) -> None:
+        self.dt_s = dt_s
+        self._origins: collections.deque[float] = collections.deque(maxlen=window)
+
+    def tick(self, k: int, seen_s: float) -> float:
+        """Step k's tick, given the one its state's arrival gives (seen_s, perf_counter)."""
+        self._origins.append(seen_s - k * self.dt_s)
+        return min(self._origins) + k * self.dt_s
 
 
 class GenerationClock:

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from agents.mpc.solver import Exchange
+from agents.runtime.clock import TickSchedule
 from agents.runtime.options import AgentOptions
 from agents.runtime.trace import RoundTrace
 from world.model.plant import aged_plan
@@ -68,6 +69,7 @@ class Mailbox:
         self.options = options or AgentOptions()
         self.nbr_index, self.nbr_weight = scenario.neighbor_table()
         self.dt_s = scenario.run.dt_s
+        self.ticks = TickSchedule(self.dt_s)
         self.any_number = range(0, self.limits.generations + 1)
         self.polished_after = scenario.ccpso.generations - scenario.ccpso.polish_generations
         self.wire = BestWire(self.limits)
@@ -182,9 +184,8 @@ class Mailbox:
         self._participants = None
         self.deadline = None
         if self.options.mode == "realtime":
-            dt_s = self.dt_s
-            tick = self.arrival.get(k, time.perf_counter()) - own.since_tick_s
-            self.deadline = tick + dt_s - self.options.margin_s
+            seen = self.arrival.get(k, time.perf_counter()) - own.since_tick_s
+            self.deadline = self.ticks.tick(k, seen) + self.dt_s - self.options.margin_s
         return own
 
     def wait_states(self, robots: tuple[int, ...]) -> np.ndarray:
