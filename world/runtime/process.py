@@ -174,8 +174,11 @@ class World:
             query.reply(keys.scenario(), reply)
 
         block = zenoh.CongestionControl.BLOCK
+        # Real time: a step's states go through Zenoh's batching, not one wake-up of a link's
+        # sender per state (docs/decisions.md, "Real-time states batched").
+        express = self.mode != "realtime"
         self._state_pubs = [
-            session.declare_publisher(keys.state(j), congestion_control=block, express=True)
+            session.declare_publisher(keys.state(j), congestion_control=block, express=express)
             for j in robots
         ]
         # Observers must never stall the run: telemetry is dropped for a slow one.
