@@ -10,6 +10,7 @@ import pytest
 from mailboxes import robot_0_mailbox
 
 from agents.runtime.clock import TICK_WINDOW, TickSchedule
+from agents.runtime.mailbox import Mailbox
 from agents.runtime.options import AgentOptions
 from world.runtime.wire import encode_state
 
@@ -42,7 +43,7 @@ def test_a_fast_delivery_is_forgotten_after_the_window_and_skipped_steps_keep_th
     assert TICK_WINDOW >= 3
 
 
-def _state_arrives(mailbox, k: int, at_s: float, since_tick_s: float) -> None:
+def _state_arrives(mailbox: Mailbox, k: int, at_s: float, since_tick_s: float) -> None:
     payload = encode_state(k, 0, np.zeros(3), since_tick_s=since_tick_s)
     mailbox.handle(("timed", ("state", 0), (payload, at_s)))
 
