@@ -52,13 +52,13 @@ def test_a_late_delivered_state_does_not_move_the_agents_deadline_past_the_world
     options = AgentOptions(mode="realtime")
     mailbox = robot_0_mailbox(options)
     margin_s = options.margin_s
-    # Step 0: the state left 1 ms after its tick and took 2 ms.
+    # Step 0: the state left just after its tick and came quickly.
     _state_arrives(mailbox, 0, T0 + 0.001 + 0.002, since_tick_s=0.001)
     mailbox.begin_step()
     assert mailbox.deadline == pytest.approx(T0 + 0.002 + DT_S - margin_s)
     mailbox.next_step()
-    # Step 1: its state took 40 ms (a starved callback thread): the deadline is still from
-    # the schedule, 2 ms after the world's, not 40.
+    # Step 1: its state came late (a starved callback thread): the deadline still follows the
+    # schedule as step 0's quick delivery showed it.
     _state_arrives(mailbox, 1, T0 + DT_S + 0.001 + 0.040, since_tick_s=0.001)
     mailbox.begin_step()
     assert mailbox.deadline == pytest.approx(T0 + DT_S + 0.002 + DT_S - margin_s)

@@ -26,10 +26,9 @@ TICK_WINDOW = 10
 class TickSchedule:
     """The world's ticks on this agent's clock. The world ticks at t0 + k dt; a state of step k
     says how long after its tick it left, so its arrival less that is the tick as seen here,
-    late by the state's delivery (milliseconds, tens of them on a crowded machine). Each such
-    sighting gives t0, late by its own delivery; the earliest of the last TICK_WINDOW is the
-    best, and never earlier than the true one (docs/decisions.md, "Deadlines from the world's
-    schedule")."""
+    late by the state's delivery, which a crowded machine stretches. Each such sighting gives
+    t0, late by its own delivery; the earliest of the last TICK_WINDOW is the best, and never
+    earlier than the true one (docs/decisions.md, "Deadlines from the world's schedule")."""
 
     def __init__(self, dt_s: float, window: int = TICK_WINDOW) -> None:
         self.dt_s = dt_s
