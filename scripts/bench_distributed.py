@@ -73,7 +73,8 @@ def distributed_run(
     presence = Presence(keys)
     robots = set(range(scenario.robot_count))
     ready_at = last_at = 0.0
-    config = session_config(mode="peer", connect=[endpoint])
+    # A client of the world, which routes the agents' tokens to it (its peers do not gossip).
+    config = session_config(mode="client", connect=[endpoint])
     # Retry every 50 ms, not up to every 1 s: a short run ends before a slow retry lands.
     config.insert_json5("connect/retry", json.dumps({**CONNECT_RETRY, "period_max_ms": 50}))
     with zenoh.open(config) as session:

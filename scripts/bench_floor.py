@@ -35,7 +35,7 @@ import zenoh
 
 from agents.runtime.agent import batch_scheduling, lower_priority
 from agents.runtime.trace import RECEIPT_FIELDS, ROUND_FIELDS, TRACE_ENV
-from scripts.network import free_port
+from scripts.network import free_port, mesh_links
 from world.model.scenario_file import default_scenario, with_overrides
 from world.runtime.cores import (
     PIN_CHOICES,
@@ -52,7 +52,6 @@ from world.runtime.session import (
     StopFlag,
     open_session,
     session_config,
-    unix_socket_endpoint,
 )
 from world.runtime.spawn import child_environment, run_folder
 from world.runtime.wire import encode_best
@@ -65,30 +64,28 @@ def floor_member(
     run_id: str,
     robot: int,
     robots: int,
-    endpoint: str,
     rounds: int,
     *,
+    listen: str,
+    peers: list[str],
     batch: bool = False,
-    links: Path | None = None,
     cpus: set[int] | None = None,
 ) -> dict:
     """One floor process: `rounds` exchanges with its ring neighbours; its round times.
-    Member 0 listens on `endpoint`, the others connect to it; with `links`, each listens on its
-    Unix socket there, as the launcher's agents do; with `cpus`, it runs there only, as an
-    agent given --cpus does."""
+    Linked as the launcher's agents are: it listens on `listen` and connects to its
+    neighbours' `peers`, with no gossip; with `cpus`, it runs there only, as an agent given
+    --cpus does."""
     if cpus is not None:
         run_on(cpus)
     lower_priority()
     scenario = default_scenario(robots)
     neighbors = scenario.neighbors[robot]
     keys = KeySpace(run_id)
-    own = unix_socket_endpoint(links, f"robot-{robot}") if links is not None else None
-    listen = [own] if own is not None else [endpoint] if robot == 0 else []
-    connect = [] if robot == 0 else [endpoint]
     stop = StopFlag().install()
     inbox, presence = Inbox(), Presence(keys)
     deadline = time.perf_counter() + 60.0
-    session = open_session(session_config(listen=listen, connect=connect), one_zenoh_thread=True)
+    config = session_config(listen=[listen], connect=peers, gossip=False)
+    session = open_session(config, one_zenoh_thread=True)
     if batch:
         batch_scheduling()
     try:
@@ -113,10 +110,11 @@ def floor_member(
                 else:
                     counts[event[1][1]] += 1
 
+        # Each member sees only its neighbours' tokens, as an agent does.
         tokens = [session.liveliness().declare_token(keys.alive_robot(robot))]
-        wait(lambda: len(presence.alive) == robots)
+        wait(lambda: presence.alive >= set(neighbors))
         tokens.append(session.liveliness().declare_token(keys.ready_robot(robot)))
-        wait(lambda: len(presence.ready) == robots)
+        wait(lambda: presence.ready >= set(neighbors))
         deadline = float("inf")
         times = np.empty(rounds)
         started = time.perf_counter()
@@ -149,17 +147,16 @@ def floor(
     pin_members: on the cores the launcher would give its agents (agent_cores)."""
     run_id = new_run_id()
     cores = agent_cores(robots, usable_cpus()) if pin_members else [None] * robots
-    with run_folder("floor") as links:
-        # Linked as the launcher's agents are: by Unix sockets when their paths fit.
-        endpoint = unix_socket_endpoint(links, "robot-0")
-        unix = ("--links", str(links)) if endpoint is not None else ()
-        endpoint = endpoint or f"tcp/127.0.0.1:{free_port()}"
+    neighbors = default_scenario(robots).neighbors
+    with run_folder("floor") as folder:
+        links = mesh_links(folder, robots)
         members = [
             subprocess.Popen(
                 [
                     *(sys.executable, "-m", "scripts.bench_floor", "--member", str(j)),
                     *("--robots", str(robots), "--rounds", str(rounds)),
-                    *("--run-id", run_id, "--endpoint", endpoint, *unix),
+                    *("--run-id", run_id, "--listen", links[j]),
+                    *(a for i in neighbors[j] for a in ("--peer", links[i])),
                     *(("--batch",) if batch else ()),
                     *(("--cpus", str(cores[j])) if cores[j] is not None else ()),
                 ],
@@ -267,8 +264,8 @@ def build_parser() -> argparse.ArgumentParser:
     # A floor process (started by this benchmark, not by hand).
     parser.add_argument("--member", type=int, help=argparse.SUPPRESS)
     parser.add_argument("--run-id", help=argparse.SUPPRESS)
-    parser.add_argument("--endpoint", help=argparse.SUPPRESS)
-    parser.add_argument("--links", type=Path, help=argparse.SUPPRESS)
+    parser.add_argument("--listen", help=argparse.SUPPRESS)
+    parser.add_argument("--peer", action="append", default=[], help=argparse.SUPPRESS)
     parser.add_argument("--cpus", help=argparse.SUPPRESS)
     return parser
 
@@ -280,10 +277,10 @@ def main(argv: list[str] | None = None) -> int:
             args.run_id,
             args.member,
             args.robots,
-            args.endpoint,
             args.rounds,
+            listen=args.listen,
+            peers=args.peer,
             batch=args.batch,
-            links=args.links,
             cpus=parse_cpus(args.cpus) if args.cpus is not None else None,
         )
         print(json.dumps(out))

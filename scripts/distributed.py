@@ -261,9 +261,10 @@ def run_distributed(
         cores: list[int | None] = [None] * scenario.robot_count
         if pins_agents(pin, mode=mode, peer_mesh=network.mode == "peer"):
             cores = agent_cores(scenario.robot_count, usable_cpus())
+        links = network.agent_links(scenario.robot_count, tmp)
         for j, core in enumerate(cores):
             agent = [*common, "--robot", str(j), *(agent_options or [])]
-            agent += network.agent_argv(j, tmp)
+            agent += network.agent_argv(j, links, scenario.neighbors[j])
             agent += ["--cpus", str(core)] if core is not None else []
             children.fork_agent(f"agent {j}", agent)
         supervisor = Supervisor(

@@ -166,7 +166,7 @@ def main(argv: list[str] | None = None) -> int:
         keys = run_keys(args, scenario.robot_count)
         check_served_size(scenario, keys.run_id, options.to_wire())
         robots = scenario.robot_count
-        network = Network.from_args(args, robots=robots, lease_s=check_lease(args.lease))
+        network = Network.from_args(args, lease_s=check_lease(args.lease))
         if network.router_listen is None:
             network.check_members(robots, keys, viewer=viz is not None and viz.enabled)
     except WireError as exc:

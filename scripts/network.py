@@ -7,9 +7,8 @@ import argparse
 import contextlib
 import dataclasses
 import socket
-import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -44,10 +43,6 @@ from world.runtime.session import (
 if TYPE_CHECKING:
     from scripts.distributed import Children
 
-# Peers link to every other peer (gossip): past this many agents, a run with no network
-# option meets at a router instead (docs/decisions.md, "A router past 24 robots").
-PEER_MESH_MAX_ROBOTS = 24
-
 
 @dataclass(frozen=True)
 class Network:
@@ -62,14 +57,30 @@ class Network:
     zenoh_config: Path | None = None  # the user's Zenoh file, passed to every child
     router_listen: str | None = None  # a secure router the launcher starts (tls/HOST:PORT)
 
-    def agent_argv(self, robot: int, folder: Path) -> list[str]:
-        """Robot `robot`'s agent's network options; in a loopback mesh it listens on a Unix
-        socket in the run's private `folder` (docs/decisions.md, "Agents linked by Unix
-        sockets"), or on a free loopback port when that path is too long."""
+    @property
+    def loopback_mesh(self) -> bool:
+        """The launcher's own peer mesh on this host: each agent links only to the world and to
+        its neighbours (docs/decisions.md, "Each agent linked to its neighbours only")."""
+        return self.mode == "peer" and is_loopback(self.endpoint)
+
+    def agent_links(self, robots: int, folder: Path) -> list[str | None]:
+        """Each agent's listening endpoint in a loopback mesh: a Unix socket in the run's
+        private `folder` (docs/decisions.md, "Agents linked by Unix sockets"), or a free
+        loopback port when that path is too long; None (Zenoh's gossip finds the peers) in
+        any other network."""
+        return list(mesh_links(folder, robots)) if self.loopback_mesh else [None] * robots
+
+    def agent_argv(
+        self, robot: int, links: Sequence[str | None], neighbors: Sequence[int]
+    ) -> list[str]:
+        """Robot `robot`'s agent's network options: with `links` (agent_links), it listens on
+        its own and connects to its neighbours'."""
         out = [*self.agent, *self.member_argv(robot_member(robot))]
-        loopback_mesh = self.mode == "peer" and is_loopback(self.endpoint)
-        link = unix_socket_endpoint(folder, f"robot-{robot}") if loopback_mesh else None
-        return out + (["--listen", link] if link is not None else [])
+        own = links[robot]
+        if own is None:
+            return out
+        peers = [link for j in neighbors if (link := links[j]) is not None]
+        return [*out, "--listen", own, *(a for link in peers for a in ("--peer", link))]
 
     def member_argv(self, member: str) -> list[str]:
         """The options that tell a child which member it is (none for an open run)."""
@@ -81,11 +92,8 @@ class Network:
         return out
 
     @classmethod
-    def from_args(
-        cls, args: argparse.Namespace, *, robots: int, lease_s: float = DEFAULT_LEASE_S
-    ) -> Network:
-        """From --router, --connect or --listen; with none of them, a peer mesh on loopback, or
-        past PEER_MESH_MAX_ROBOTS robots a router the world opens on loopback."""
+    def from_args(cls, args: argparse.Namespace, *, lease_s: float = DEFAULT_LEASE_S) -> Network:
+        """From --router, --connect or --listen; with none of them, a peer mesh on loopback."""
         zcfg = getattr(args, "zenoh_config", None)
         if zcfg is not None:
             check_user_file(zcfg)
@@ -103,24 +111,18 @@ class Network:
             ep = tls_endpoints([args.connect], "--connect")[0]
             net = ("--connect", ep)
             return cls(net, net, "client", ep, lease_s, credentials.resolve(), zcfg)
-        router = args.router
-        no_network = args.router is None and args.connect is None and args.listen is None
-        if no_network and robots > PEER_MESH_MAX_ROBOTS:
-            router = f"tcp/127.0.0.1:{free_port()}"
-            print(
-                f"note: {robots} robots: every process joins a router at {router} (a peer "
-                f"mesh of more than {PEER_MESH_MAX_ROBOTS} agents is slow to form and to close)",
-                file=sys.stderr,
-            )
-        if router is not None:
-            ep = check_endpoint(router)
-            world = ("--router", ep, *(("--insecure",) if args.router is not None else ()))
+        if args.router is not None:  # --insecure: the world opens a plain router there
+            ep = check_endpoint(args.router)
+            world = ("--router", ep, "--insecure")
             return cls(world, ("--connect", ep), "client", ep, lease_s, None, zcfg)
         if args.connect is not None:
             ep = check_endpoint(args.connect)
             return cls(("--connect", ep), ("--connect", ep), "client", ep, lease_s, None, zcfg)
         ep = check_endpoint(args.listen or f"tcp/127.0.0.1:{free_port()}")
-        return cls(("--listen", ep), ("--peer", ep), "peer", ep, lease_s, None, zcfg)
+        # On this host the launcher names every link the run needs; across hosts gossip finds them.
+        sparse = ("--no-gossip",) if is_loopback(ep) else ()
+        world, agent = ("--listen", ep, *sparse), ("--peer", ep, *sparse)
+        return cls(world, agent, "peer", ep, lease_s, None, zcfg)
 
     @classmethod
     def secure_router(
@@ -162,7 +164,8 @@ class Network:
             settings = client_settings(
                 member, [self.endpoint], connect_timeout_s=connect_timeout_s, lease_s=self.lease_s
             )
-        elif self.mode == "client":
+        elif self.mode == "client" or self.loopback_mesh:
+            # In a loopback mesh, a client of the world, which routes the agents' tokens to it.
             settings = session_settings(
                 mode="client",
                 connect=[self.endpoint],
@@ -202,6 +205,13 @@ def prepare_credentials(network: Network, folder: Path, keys: KeySpace, robots: 
     target = network.credentials or folder
     prepare(target, keys.run_id, robots, hosts=network.router_hosts(), prefix=keys.prefix)
     return dataclasses.replace(network, credentials=target.resolve())
+
+
+def mesh_links(folder: Path, robots: int) -> list[str]:
+    """Robot j's endpoint in a mesh on this host: a Unix socket `robot-<j>` in `folder`, or a
+    free loopback port when that path is too long."""
+    sockets = [unix_socket_endpoint(folder, f"robot-{j}") for j in range(robots)]
+    return [s if s is not None else f"tcp/127.0.0.1:{free_port()}" for s in sockets]
 
 
 def free_port() -> int:

@@ -1,6 +1,6 @@
-"""A rogue Zenoh peer for tests: garbage on every key of a running run, then a JSON summary.
+"""A rogue Zenoh client for tests: garbage on every key of a running run, then a JSON summary.
 
-Run as `PYTHONPATH=. python tests/rogue_publisher.py --peer EP --run-id ID --scenario FILE.json`.
+Run as `PYTHONPATH=. python tests/rogue_publisher.py --connect EP --run-id ID --scenario FILE.json`.
 It waits until every robot is ready (so its puts reach every subscriber), then until the world's
 telemetry shows step 1 done (so a message for step 0 is stale everywhere), publishes its
 garbage with reliable, blocking puts, and prints {"sent": {key: count}, "sent_by_step": k}.
@@ -114,7 +114,7 @@ def garbage(kind: str, robot: int, scenario: Scenario, rng: np.random.Generator)
 
 def main() -> int:
     parser = argparse.ArgumentParser()
-    parser.add_argument("--peer", required=True)
+    parser.add_argument("--connect", required=True, help="the world: its client reaches the run")
     parser.add_argument("--run-id", required=True)
     parser.add_argument("--scenario", type=Path, required=True)
     args = parser.parse_args()
@@ -124,7 +124,7 @@ def main() -> int:
     events: queue.SimpleQueue[tuple[str, Any, Any]] = queue.SimpleQueue()
     presence = Presence(keys)
     rng = np.random.default_rng(int.from_bytes(os.urandom(4), "little"))
-    with zenoh.open(session_config(mode="peer", connect=[args.peer])) as session:
+    with zenoh.open(session_config(mode="client", connect=[args.connect])) as session:
         watch = session.liveliness().declare_subscriber(
             keys.presence(),
             lambda s: events.put(("presence", str(s.key_expr), s.kind == zenoh.SampleKind.PUT)),

@@ -165,7 +165,7 @@ def test_rogue_publisher_changes_nothing_and_every_message_is_counted(
     )
     rogue = processes.start(
         str(ROOT / "tests" / "rogue_publisher.py"),
-        *("--peer", endpoint, "--run-id", run_id, "--scenario", str(resolved)),
+        *("--connect", endpoint, "--run-id", run_id, "--scenario", str(resolved)),
     )
     code, _, stderr = finish(launcher)
     assert code == 0, stderr
@@ -274,6 +274,30 @@ def test_the_agents_of_a_loopback_mesh_link_by_unix_sockets_in_the_runs_private_
     assert not folder.exists()
 
 
+def test_a_loopback_mesh_links_each_agent_to_the_world_and_its_neighbours_only(
+    tmp_path: Path,
+) -> None:
+    from scripts.launch import build_parser
+    from scripts.network import Network
+
+    network = Network.from_args(build_parser().parse_args([]))
+    links = network.agent_links(6, tmp_path)
+    assert links == [f"{UNIX_SOCKET}{tmp_path.resolve()}/robot-{j}.sock" for j in range(6)]
+    assert network.world == ("--listen", network.endpoint, "--no-gossip")
+    argv = network.agent_argv(0, links, (1, 5))
+    assert argv == [
+        *("--peer", network.endpoint, "--no-gossip", "--listen", links[0]),
+        *("--peer", links[1], "--peer", links[5]),
+    ]
+    # The launcher is a client of the world, which routes every agent's tokens to it.
+    assert network.launcher_config(1.0).get_json("mode") == '"client"'
+    # Across hosts the launcher cannot name the links: gossip finds them.
+    across = Network.from_args(build_parser().parse_args(["--listen", "tcp/0.0.0.0:7447"]))
+    assert "--no-gossip" not in across.world + across.agent
+    assert across.agent_links(6, tmp_path) == [None] * 6
+    assert across.agent_argv(0, [None] * 6, (1, 5)) == ["--peer", "tcp/0.0.0.0:7447"]
+
+
 def test_pinned_agents_outnumbering_the_cores_each_run_on_one_core_every_thread(
     tmp_path: Path, scenario_file: ScenarioFile, processes: Processes
 ) -> None:
@@ -352,6 +376,11 @@ def test_when_every_robot_is_gone_the_world_fails_and_keeps_the_steps_done(
         ("world", ["--run-id", "r", "--scenario", "/no/such.toml"], "cannot read"),
         ("agents", ["--run-id", "r", "--robot", "-1"], "--robot"),
         ("agents", ["--run-id", "r*", "--robot", "0"], "run id"),
+        (
+            "agents",
+            ["--run-id", "r", "--robot", "0", "--connect", "tcp/127.0.0.1:7447", "--no-gossip"],
+            "--no-gossip: only for peer mode",
+        ),
     ],
 )
 def test_bad_input_is_one_line_and_exit_code_2(

@@ -6,11 +6,14 @@ import json
 import logging
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import msgpack
 import numpy as np
 import pytest
+import zenoh
+from helpers import free_port
 
 from world.model.scenario_file import scenario_from_dict
 from world.model.steps import StepTelemetry
@@ -545,6 +548,35 @@ def test_a_session_may_listen_and_connect_on_unix_sockets(tmp_path: Path) -> Non
     assert json.loads(config.get_json("listen/endpoints")) == [socket]
     assert json.loads(config.get_json("connect/endpoints")) == [socket]
     assert unix_socket_endpoint(tmp_path / ("x" * 100), "robot-0") is None  # past sun_path
+
+
+@pytest.mark.parametrize("gossip", [False, True])
+def test_a_peer_without_gossip_links_only_to_the_peers_it_names(
+    tmp_path: Path, gossip: bool
+) -> None:
+    """The launcher's loopback mesh: every agent names the world and its neighbours. Without
+    gossip, c (which names only the hub) never links to a and b; with it, it links to both."""
+    hub = f"tcp/127.0.0.1:{free_port()}"
+    a, b, c = (unix_socket_endpoint(tmp_path, name) for name in "abc")
+    configs = [
+        session_config(listen=[hub], gossip=gossip),
+        session_config(listen=[a], connect=[hub], gossip=gossip),
+        session_config(listen=[b], connect=[hub, a], gossip=gossip),
+        session_config(listen=[c], connect=[hub], gossip=gossip),
+    ]
+    sessions = []
+    try:
+        for config in configs:
+            sessions.append(zenoh.open(config))
+        peers = lambda s: len(list(s.info.peers_zid()))  # noqa: E731
+        deadline = time.perf_counter() + 10.0
+        while peers(sessions[2]) < 2 + gossip and time.perf_counter() < deadline:
+            time.sleep(0.05)
+        time.sleep(0.5)  # time for gossip, where it is on, to link c
+        assert [peers(s) for s in sessions] == ([3, 3, 3, 3] if gossip else [3, 2, 2, 1])
+    finally:
+        for session in sessions:
+            session.close()
 
 
 def test_stale_payloads_are_counted_and_bad_ones_logged_once_per_source(

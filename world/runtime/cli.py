@@ -140,6 +140,12 @@ def add_session_arguments(
         + (f" (default: {peer_default})" if peer_default else ""),
     )
     group.add_argument(
+        "--no-gossip",
+        action="store_true",
+        help="peer mode: link only to the --peer endpoints and to the peers that link here, "
+        "not to the peers they know (Zenoh's gossip off)",
+    )
+    group.add_argument(
         "--connect", metavar="ENDPOINT", help="client mode: join the Zenoh router at ENDPOINT"
     )
     group.add_argument("--prefix", default=DEFAULT_PREFIX, help="key prefix (default: %(default)s)")
@@ -208,6 +214,9 @@ def config_from_args(
     credentials = getattr(args, "credentials", None)
     if user_file is not None:
         check_user_file(user_file)
+    no_gossip = getattr(args, "no_gossip", False)
+    if no_gossip and (router is not None or args.connect is not None or credentials is not None):
+        raise WireError("--no-gossip: only for peer mode (--listen, --peer)")
     if credentials is not None:
         return _secure_config(args, credentials, member, router, connect_timeout_s, lease_s)
     if router is not None:
@@ -226,7 +235,9 @@ def config_from_args(
     else:
         listen = [args.listen or listen_default or LOOPBACK_ANY_PORT]
         peers = args.peer if args.peer else ([peer_default] if peer_default else [])
-        settings = session_settings(mode="peer", listen=listen, connect=peers, lease_s=lease_s)
+        settings = session_settings(
+            mode="peer", listen=listen, connect=peers, lease_s=lease_s, gossip=not no_gossip
+        )
     return zenoh_config(settings, user_file)
 
 

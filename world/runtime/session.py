@@ -72,6 +72,7 @@ def session_settings(
     connect: Sequence[str] = (),
     connect_timeout_s: float = 60.0,
     lease_s: float | None = None,
+    gossip: bool = True,
 ) -> dict[str, Any]:
     """The settings of session_config as a plain dict in Zenoh's configuration layout."""
     if mode not in MODES:
@@ -92,6 +93,8 @@ def session_settings(
     }
     if mode == "client":
         settings["connect"]["timeout_ms"] = round(connect_timeout_s * 1000)
+    if not gossip:
+        settings["scouting"]["gossip"] = {"enabled": False}
     if lease_s is not None:
         settings["transport"] = {"link": {"tx": {"lease": round(lease_s * 1000)}}}
     return settings
@@ -104,11 +107,13 @@ def session_config(
     connect: Sequence[str] = (),
     connect_timeout_s: float = 60.0,
     lease_s: float | None = None,
+    gossip: bool = True,
 ) -> zenoh.Config:
     """A Zenoh config with multicast scouting off and only the given endpoints.
 
     peer: listens on `listen` (default: any free loopback port, so that gossip can link every
-    peer of the run directly; peers do not route for each other), connects to `connect`.
+    peer of the run directly; peers do not route for each other), connects to `connect`;
+    without gossip it links only to `connect` and to the peers that connect to it.
     client: connects to the router at `connect`, waiting up to connect_timeout_s for it.
     router: listens on `listen`, routes for clients (no zenohd binary needed).
     lease_s: how long a silent (e.g. SIGSTOPped) session keeps its liveliness tokens.
@@ -119,6 +124,7 @@ def session_config(
         connect=connect,
         connect_timeout_s=connect_timeout_s,
         lease_s=lease_s,
+        gossip=gossip,
     )
     return insert_settings(zenoh.Config(), settings)
 
