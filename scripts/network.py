@@ -60,7 +60,8 @@ class Network:
     @property
     def loopback_mesh(self) -> bool:
         """The launcher's own peer mesh on this host: each agent links only to the world and to
-        its neighbours (docs/decisions.md, "Each agent linked to its neighbours only")."""
+        its neighbours (docs/decisions.md, "Each agent linked to the world and its neighbours
+        only")."""
         return self.mode == "peer" and is_loopback(self.endpoint)
 
     def agent_links(self, robots: int, folder: Path) -> list[str | None]:

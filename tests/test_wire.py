@@ -568,12 +568,13 @@ def test_a_peer_without_gossip_links_only_to_the_peers_it_names(
     try:
         for config in configs:
             sessions.append(zenoh.open(config))
-        peers = lambda s: len(list(s.info.peers_zid()))  # noqa: E731
+        expected = [3, 3, 3, 3] if gossip else [3, 2, 2, 1]
+        linked = lambda: [len(list(s.info.peers_zid())) for s in sessions]  # noqa: E731
         deadline = time.perf_counter() + 10.0
-        while peers(sessions[2]) < 2 + gossip and time.perf_counter() < deadline:
+        while linked() != expected and time.perf_counter() < deadline:
             time.sleep(0.05)
-        time.sleep(0.5)  # time for gossip, where it is on, to link c
-        assert [peers(s) for s in sessions] == ([3, 3, 3, 3] if gossip else [3, 2, 2, 1])
+        time.sleep(0.5)  # and no more links come
+        assert linked() == expected
     finally:
         for session in sessions:
             session.close()
