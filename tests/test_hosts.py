@@ -214,8 +214,10 @@ def hosts() -> Iterator[dict[str, str]]:
 class Hosts:
     """One secure run across the namespaces: its credentials, its router, world and agents."""
 
-    def __init__(self, hosts: dict[str, str], processes: Processes, tmp_path: Path) -> None:
-        self.hosts, self.processes = hosts, processes
+    def __init__(
+        self, hosts: dict[str, str], processes: Processes, tmp_path: Path, lease_s: float = 1.0
+    ) -> None:
+        self.hosts, self.processes, self.lease = hosts, processes, f"{lease_s:g}"
         self.port = free_port()
         self.run_id = f"hosts-{os.getpid()}-{self.port}"
         self.folder = tmp_path / "creds"
@@ -241,7 +243,7 @@ class Hosts:
         router = self.start(
             "r",
             *("-m", "world.router", "--credentials", str(self.folder / "router")),
-            *("--listen", f"tls/0.0.0.0:{self.port}", "--lease", "1"),
+            *("--listen", f"tls/0.0.0.0:{self.port}", "--lease", self.lease),
         )
         assert router.stdout is not None
         assert router.stdout.readline().startswith("router listening"), finish(router, 10)
@@ -252,7 +254,7 @@ class Hosts:
         return self.start(
             ns,
             *("-m", module, "--run-id", self.run_id, "--connect", connect),
-            *("--credentials", str(self.folder / name), *argv),
+            *("--credentials", str(self.folder / name), "--lease", self.lease, *argv),
         )
 
     def watcher(self) -> Watcher:
@@ -289,11 +291,14 @@ def test_lockstep_across_hosts_with_a_link_down_for_half_a_second_equals_inproce
     hosts: dict[str, str], tmp_path: Path, scenario_file: ScenarioFile, processes: Processes
 ) -> None:
     """Router, world and agents each in their own namespace, in the secure topology; the agents'
-    link down for 0.5 s mid-run: the run completes bit-identical to the in-process run. An
+    link down for 0.5 s mid-run: the run completes bit-identical to the in-process run. The
+    lease is 2 s: with 1 s, TCP's retransmission backoff and the keep-alive's phase stretched
+    the cut's silence past the lease in 1 run of about 40 (3 of 12 with a 0.8 s cut), and the
+    world ran those steps without the robots it then saw leave (docs/running.md). An
     outsider in a fourth namespace, which reaches the router's port, with the run's CA
     certificate (as a leak would give) but no credentials, opens no session by tcp/ or tls/:
     it reads nothing and publishes nothing."""
-    run = Hosts(hosts, processes, tmp_path)
+    run = Hosts(hosts, processes, tmp_path, lease_s=2.0)
     toml = scenario_file(duration_s=30.0)
     out = tmp_path / "run.npz"
     run.router()
