@@ -292,9 +292,9 @@ def test_lockstep_across_hosts_with_a_link_down_for_half_a_second_equals_inproce
 ) -> None:
     """Router, world and agents each in their own namespace, in the secure topology; the agents'
     link down for 0.5 s mid-run: the run completes bit-identical to the in-process run. The
-    lease is 2 s: with 1 s, TCP's retransmission backoff and the keep-alive's phase stretched
-    the cut's silence past the lease in 1 run of about 40 (3 of 12 with a 0.8 s cut), and the
-    world ran those steps without the robots it then saw leave (docs/running.md). An
+    lease is 2 s, twice the cut and more: a cut's silence outlasts the cut (the keep-alive's
+    phase, TCP's backoff), and past the lease the robots leave (docs/decisions.md, "A lease of
+    1 s"). An
     outsider in a fourth namespace, which reaches the router's port, with the run's CA
     certificate (as a leak would give) but no credentials, opens no session by tcp/ or tls/:
     it reads nothing and publishes nothing."""
