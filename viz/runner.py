@@ -71,14 +71,14 @@ class Session:
             stop.install()
             while not stop:
                 time.sleep(0.1)
-        done = self.pipeline.close()
+        files_done, done = self.pipeline.close()
         for name, stats in self.pipeline.stats().items():
             line = f"viz: {name}: {stats.logged} steps logged, {stats.dropped} dropped"
             if stats.unlogged:
                 line += f", {stats.unlogged} still queued when it was closed"
             print(line + (f", failed: {stats.error}" if stats.error else ""), file=sys.stderr)
         failed = any(s.error for s in self.pipeline.stats().values())
-        if code == EXIT_OK and (failed or not done):
+        if code == EXIT_OK and (failed or not files_done):
             code = EXIT_FAILED
         if not done:
             # A viewer stream stuck in the SDK would hang the interpreter's exit: the files are

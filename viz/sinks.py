@@ -324,15 +324,21 @@ class Pipeline:
         time.sleep(timeout_s)
         return False
 
-    def close(self, *, file_timeout_s: float = 60.0, viewer_timeout_s: float = 5.0) -> bool:
-        """Finish every sink; True when all closed in time (files get the longer timeout)."""
-        finished = True
+    def close(
+        self, *, file_timeout_s: float = 60.0, viewer_timeout_s: float = 10.0
+    ) -> tuple[bool, bool]:
+        """Finish every sink (files get the longer timeout): whether every file closed in time,
+        and whether every sink did. A viewer's timeout exceeds its flush (2 s) and the SDK's
+        close of a connection that never opened (about 5 s, which records its error); a viewer
+        killed mid-run may leave its stream stuck in the SDK, which costs the files nothing."""
+        files, every = True, True
         for worker in sorted(self.workers, key=lambda w: not w.sink.is_file):
             timeout = file_timeout_s if worker.sink.is_file else viewer_timeout_s
             if not worker.finish(timeout):
                 log.warning("sink %s did not finish within %g s", worker.sink.name, timeout)
-                finished = False
-        return finished
+                every = False
+                files = files and not worker.sink.is_file
+        return files, every
 
     def stats(self) -> dict[str, SinkStats]:
         return {s.name: s.stats for s in self.sinks}
