@@ -337,7 +337,8 @@ class Pipeline:
             if not worker.finish(timeout):
                 log.warning("sink %s did not finish within %g s", worker.sink.name, timeout)
                 every = False
-                files = files and not worker.sink.is_file
+                if worker.sink.is_file:
+                    files = False
         return files, every
 
     def stats(self) -> dict[str, SinkStats]:
