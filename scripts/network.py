@@ -64,24 +64,23 @@ class Network:
         only")."""
         return self.mode == "peer" and is_loopback(self.endpoint)
 
-    def agent_links(self, robots: int, folder: Path) -> list[str | None]:
+    def agent_links(self, robots: int, folder: Path) -> list[str] | None:
         """Each agent's listening endpoint in a loopback mesh: a Unix socket in the run's
         private `folder` (docs/decisions.md, "Agents linked by Unix sockets"), or a free
         loopback port when that path is too long; None (Zenoh's gossip finds the peers) in
         any other network."""
-        return list(mesh_links(folder, robots)) if self.loopback_mesh else [None] * robots
+        return mesh_links(folder, robots) if self.loopback_mesh else None
 
     def agent_argv(
-        self, robot: int, links: Sequence[str | None], neighbors: Sequence[int]
+        self, robot: int, links: Sequence[str] | None, neighbors: Sequence[int]
     ) -> list[str]:
         """Robot `robot`'s agent's network options: with `links` (agent_links), it listens on
         its own and connects to its neighbours'."""
         out = [*self.agent, *self.member_argv(robot_member(robot))]
-        own = links[robot]
-        if own is None:
+        if links is None:
             return out
-        peers = [link for j in neighbors if (link := links[j]) is not None]
-        return [*out, "--listen", own, *(a for link in peers for a in ("--peer", link))]
+        peers = [a for j in neighbors for a in ("--peer", links[j])]
+        return [*out, "--listen", links[robot], *peers]
 
     def member_argv(self, member: str) -> list[str]:
         """The options that tell a child which member it is (none for an open run)."""

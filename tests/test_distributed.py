@@ -294,8 +294,8 @@ def test_a_loopback_mesh_links_each_agent_to_the_world_and_its_neighbours_only(
     # Across hosts the launcher cannot name the links: gossip finds them.
     across = Network.from_args(build_parser().parse_args(["--listen", "tcp/0.0.0.0:7447"]))
     assert "--no-gossip" not in across.world + across.agent
-    assert across.agent_links(6, tmp_path) == [None] * 6
-    assert across.agent_argv(0, [None] * 6, (1, 5)) == ["--peer", "tcp/0.0.0.0:7447"]
+    assert across.agent_links(6, tmp_path) is None
+    assert across.agent_argv(0, None, (1, 5)) == ["--peer", "tcp/0.0.0.0:7447"]
 
 
 def test_pinned_agents_outnumbering_the_cores_each_run_on_one_core_every_thread(

@@ -294,10 +294,9 @@ def test_lockstep_across_hosts_with_a_link_down_for_half_a_second_equals_inproce
     link down for 0.5 s mid-run: the run completes bit-identical to the in-process run. The
     lease is 2 s, twice the cut and more: a cut's silence outlasts the cut (the keep-alive's
     phase, TCP's backoff), and past the lease the robots leave (docs/decisions.md, "A lease of
-    1 s"). An
-    outsider in a fourth namespace, which reaches the router's port, with the run's CA
-    certificate (as a leak would give) but no credentials, opens no session by tcp/ or tls/:
-    it reads nothing and publishes nothing."""
+    1 s"). An outsider in a fourth namespace, which reaches the router's port, with the run's
+    CA certificate (as a leak would give) but no credentials, opens no session by tcp/ or
+    tls/: it reads nothing and publishes nothing."""
     run = Hosts(hosts, processes, tmp_path, lease_s=2.0)
     toml = scenario_file(duration_s=30.0)
     out = tmp_path / "run.npz"
