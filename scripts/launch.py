@@ -163,6 +163,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         check_startup_timeout(args.startup_timeout)
         options = run_options_from_args(args)
+        options.check_period(scenario.run.dt_s)
         keys = run_keys(args, scenario.robot_count)
         check_served_size(scenario, keys.run_id, options.to_wire())
         robots = scenario.robot_count

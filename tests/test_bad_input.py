@@ -32,6 +32,10 @@ def one_error_line(processes: Processes, *argv: str) -> str:
         (["--lease", "nan"], "--lease: must be in [0.1, 600] seconds, got nan"),
         (["--delay-s", "nan"], "faults.delay_s: must be finite and >= 0, got nan"),
         (["--margin", "nan"], "--margin: must be in [0, 10)"),
+        (
+            ["--mode", "realtime", "--margin", "0.2"],
+            "--margin: must be below the control period run.dt_s = 0.2 s, got 0.2",
+        ),
         (["--set", "polish=3"], "--set polish=3: give table.key=VALUE"),
         (["--set", "mpc.nash_gap=yes"], "'yes' is not a TOML value"),
         (["--set", "ccpso.polish_iterations=0"], "ccpso.polish_iterations: must be in [1, 1000]"),

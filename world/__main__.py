@@ -117,6 +117,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         check_startup_timeout(args.startup_timeout)
         options = run_options_from_args(args)
+        options.check_period(scenario.run.dt_s)
         keys = KeySpace(args.run_id, args.prefix)
         check_served_size(scenario, keys.run_id, options.to_wire())
         if not (math.isfinite(args.step_timeout) and 0 < args.step_timeout <= 3600):

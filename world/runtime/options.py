@@ -75,6 +75,15 @@ class RunOptions:
         if type(self.refine) is not bool:
             raise WireError(f"refine: must be true or false, got {self.refine!r}")
 
+    def check_period(self, dt_s: float) -> None:
+        """WireError unless a real-time margin leaves part of the control period dt_s: with
+        margin >= dt every deadline would fall before its step's states go out."""
+        if self.mode == "realtime" and self.margin_s >= dt_s:
+            raise WireError(
+                f"--margin: must be below the control period run.dt_s = {dt_s:g} s, "
+                f"got {self.margin_s:g}"
+            )
+
     def to_wire(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
