@@ -36,7 +36,9 @@ import zenoh
 from agents.runtime.agent import batch_scheduling, lower_priority
 from agents.runtime.trace import RECEIPT_FIELDS, ROUND_FIELDS, TRACE_ENV
 from scripts.network import free_port, mesh_links
+from world.model.scenario import ScenarioError
 from world.model.scenario_file import default_scenario, with_overrides
+from world.runtime.cli import fail
 from world.runtime.cores import (
     PIN_CHOICES,
     agent_cores,
@@ -285,7 +287,12 @@ def main(argv: list[str] | None = None) -> int:
         )
         print(json.dumps(out))
         return 0
-    with_overrides(default_scenario(args.robots), duration_s=args.duration)  # checks the values
+    try:
+        with_overrides(default_scenario(args.robots), duration_s=args.duration)  # checks them
+    except ScenarioError as exc:
+        fail(str(exc))
+    if not 1 <= args.rounds <= 10_000_000:
+        fail(f"--rounds: must be in [1, 10000000], got {args.rounds}")
     results: dict[str, float] = {"robots": args.robots, "floor_rounds": args.rounds}
     pinned = pins_agents(args.pin, mode="lockstep", peer_mesh=True)
     measured = floor(args.robots, args.rounds, batch=args.batch, pin_members=pinned)

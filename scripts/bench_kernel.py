@@ -24,15 +24,26 @@ import subprocess
 import sys
 from pathlib import Path
 
+from world.runtime.cli import fail
+
 # Runs in the tree under test (only what both trees have: scripts.bench, solve_step), as a
 # worker: one line in ("fixed", "changing" or "inprocess"), one JSON line out.
 _WORKER = r"""
-import json, sys, time
-import numpy as np
-from agents.inprocess import run_inprocess
-from agents.mpc.problem import step_problem
-from agents.mpc.solver import robot_rng, solve_step
-from world.model.scenario_file import default_scenario, with_overrides
+import json, os, sys, time
+try:
+    import numpy as np
+    import agents.inprocess
+    from agents.inprocess import run_inprocess
+    from agents.mpc.problem import step_problem
+    from agents.mpc.solver import robot_rng, solve_step
+    from world.model.scenario_file import default_scenario, with_overrides
+except ImportError as exc:
+    print(f"cannot import what it measures: {exc}", flush=True)
+    raise SystemExit(1)
+origin = os.path.abspath(agents.inprocess.__file__)
+if not origin.startswith(os.path.abspath(".") + os.sep):  # the tree lacks it: another's came
+    print(f"its modules come from {os.path.dirname(origin)}", flush=True)
+    raise SystemExit(1)
 
 duration_s = float(sys.argv[1])
 scenario = default_scenario()
@@ -101,8 +112,8 @@ class Worker:
             stdout=subprocess.PIPE,
             text=True,
         )
-        if self._line() != "ready":
-            raise RuntimeError(f"the worker in {tree} did not start")
+        if (line := self._line()) != "ready":
+            raise RuntimeError(f"the worker in {tree} did not start: {line}")
 
     def _line(self) -> str:
         assert self.process.stdout is not None
@@ -141,11 +152,29 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def check_args(args: argparse.Namespace) -> None:
+    """Exit 2 naming the flag unless the other tree is a checkout and the counts make a run."""
+    if not (args.against / "agents" / "mpc" / "ccpso.py").is_file():
+        fail(f"--against: {str(args.against)!r} is not a ccmpc checkout (no agents/mpc/ccpso.py)")
+    if args.pairs < 1 or args.inprocess_pairs < 1:
+        fail(
+            f"--pairs and --inprocess-pairs: must be >= 1, got {args.pairs}, {args.inprocess_pairs}"
+        )
+    if not 0 < args.duration <= 1000:
+        fail(f"--duration: must be in (0, 1000] simulated seconds, got {args.duration}")
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    check_args(args)
     here = Path(__file__).resolve().parents[1]
     trees = {"this": here, "against": args.against.resolve()}
-    workers = {name: Worker(tree, args.duration) for name, tree in trees.items()}
+    workers = {"this": Worker(here, args.duration)}
+    try:
+        workers["against"] = Worker(trees["against"], args.duration)
+    except RuntimeError as exc:  # an old checkout without what the worker measures
+        workers["this"].close()
+        fail(f"--against: {exc}")
     runs: dict[str, dict[str, list[dict[str, float]]]] = {
         name: {what: [] for what in FIGURES} for name in trees
     }

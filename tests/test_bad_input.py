@@ -47,6 +47,33 @@ def test_launcher_flags(processes: Processes, args: list[str], message: str) -> 
     assert message in one_error_line(processes, "-m", "scripts.launch", *args)
 
 
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["scripts.bench_floor", "--robots", "0"], "--robots: needs 1 to 1000 robots, got 0"),
+        (["scripts.bench_floor", "--rounds", "-5"], "--rounds: must be in [1, 10000000], got -5"),
+        (["scripts.bench_kernel", "--against", "."], "--pairs and --inprocess-pairs"),
+    ],
+)
+def test_benchmark_flags(processes: Processes, args: list[str], message: str) -> None:
+    extra = ["--pairs", "0"] if args[0] == "scripts.bench_kernel" else []
+    assert message in one_error_line(processes, "-m", *args, *extra)
+
+
+def test_a_kernel_benchmark_against_a_folder_that_is_no_checkout_measures_nothing(
+    processes: Processes, tmp_path: Path
+) -> None:
+    """It once ran both workers on this tree's modules and reported a ratio of 1."""
+    line = one_error_line(processes, "-m", "scripts.bench_kernel", "--against", str(tmp_path))
+    assert f"--against: {str(tmp_path)!r} is not a ccmpc checkout" in line
+    (tmp_path / "agents" / "mpc").mkdir(parents=True)
+    (tmp_path / "agents" / "mpc" / "ccpso.py").touch()
+    line = one_error_line(
+        processes, "-m", "scripts.bench_kernel", "--against", str(tmp_path), "--pairs", "1"
+    )
+    assert "--against: the worker in" in line and "cannot import what it measures" in line
+
+
 def test_an_agent_given_a_cpu_it_may_not_use_says_so(processes: Processes) -> None:
     line = one_error_line(
         processes, "-m", "agents", "--run-id", "r", "--robot", "0", "--cpus", "100000"
