@@ -9,20 +9,18 @@ from __future__ import annotations
 
 import argparse
 import sys
-import zipfile
 from pathlib import Path
 
 import numpy as np
 
-from world.model.record import MACHINE_FIELDS
+from world.model.record import MACHINE_FIELDS, read_npz
 
 
 def load_arrays(path: Path) -> dict[str, np.ndarray]:
     """Every array of an .npz record; ValueError naming the problem when it is not one."""
     try:
-        with np.load(path, allow_pickle=False) as data:
-            return {name: data[name] for name in data.files}
-    except (OSError, zipfile.BadZipFile, EOFError, ValueError) as exc:
+        return read_npz(path)
+    except ValueError as exc:
         raise ValueError(f"{path}: not a run record ({exc})") from None
 
 

@@ -157,11 +157,19 @@ def test_corrupt_and_inconsistent_records_are_named(tmp_path: Path) -> None:
     flipped = bytearray(good.read_bytes())
     flipped[len(flipped) // 2] ^= 0xFF
     (tmp_path / "flipped.npz").write_bytes(bytes(flipped))
+    np.save(tmp_path / "bare.npy", data["states"])  # np.load takes it, and returned no archive
+    (tmp_path / "bare.npy").rename(tmp_path / "bare.npz")
+    (tmp_path / "text.npz").write_text("states")
+    (tmp_path / "folder.npz").mkdir()
     expected = {
         "one_dim": "states must be (K + 1, M, 3)",
         "fewer_robots": "its scenario has 5 robots, its states 2",
         "short_inputs": "inputs must be (2, 5, 2)",
         "flipped": "damaged",
+        "bare": "not an .npz archive",
+        "text": "not an .npz archive",
+        "folder": "Is a directory",
+        "absent": "No such file",
     }
     for name, message in expected.items():
         with pytest.raises(ValueError, match=re.escape(message)):

@@ -63,11 +63,8 @@ class _RecordMethods:
     @classmethod
     def load(cls, path: str | Path) -> RunRecord:
         """Read a run.npz; a file that is not one raises ValueError naming what is wrong."""
-        try:
-            with np.load(path, allow_pickle=False) as data:
-                values = {f.name: data[f.name] for f in fields(cls) if f.name in data}
-        except (zipfile.BadZipFile, EOFError, zlib.error, ValueError) as exc:
-            raise ValueError(f"not an .npz archive, or a damaged one ({exc})") from None
+        arrays = read_npz(path)
+        values = {f.name: arrays[f.name] for f in fields(cls) if f.name in arrays}
         missing = sorted({"states", "inputs", "scenario"} - set(values))
         if missing:
             raise ValueError(f"not a run record: no {', '.join(missing)}")
@@ -147,6 +144,23 @@ RunRecord.__module__ = __name__
 RunRecord.__doc__ = """Arrays of one run, K steps, M robots, horizon N, L generations: the
 CORE_FIELDS, then one (K, M, ...) array per field of ROBOT_STEP_FIELDS and one (K,) array per
 field of WORLD_STEP_FIELDS (docs/reference/record.md lists them all)."""
+
+
+def read_npz(path: str | Path) -> dict[str, np.ndarray]:
+    """Every array of an .npz archive; ValueError naming what is wrong for a file that is not
+    one (missing, a folder, a bare .npy or a pickle, which np.load would also take, damaged)."""
+    try:
+        with open(path, "rb") as file:
+            head = file.read(4)
+    except OSError as exc:
+        raise ValueError(exc.strerror or str(exc)) from None
+    if head != b"PK\x03\x04":  # an .npz is a zip
+        raise ValueError("not an .npz archive: a run record is a zip of arrays")
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            return {name: data[name] for name in data.files}
+    except (zipfile.BadZipFile, EOFError, zlib.error, ValueError, OSError) as exc:
+        raise ValueError(f"a damaged .npz archive ({exc})") from None
 
 
 @dataclass(frozen=True)
