@@ -30,7 +30,8 @@ def one_error_line(processes: Processes, *argv: str) -> str:
         (["--startup-timeout", "inf"], "--startup-timeout: must be in (0, 3600] seconds, got inf"),
         (["--startup-timeout", "1e300"], "--startup-timeout: must be in (0, 3600]"),
         (["--lease", "nan"], "--lease: must be in [0.1, 600] seconds, got nan"),
-        (["--delay-s", "nan"], "faults.delay_s: must be finite and >= 0, got nan"),
+        (["--delay-s", "nan"], "faults.delay_s: must be finite and in [0, 3600] s, got nan"),
+        (["--delay-s", "1e12"], "in [0, 3600] s, got 1000000000000.0"),
         (["--margin", "nan"], "--margin: must be in [0, 10)"),
         (
             ["--mode", "realtime", "--margin", "0.2"],

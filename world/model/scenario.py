@@ -142,7 +142,7 @@ KEY_DOCS: dict[str, str] = {
     "ccpso.polish_iterations": "at most this many iterations per polish; 1 to 1,000",
     "faults.drop_best_fraction": "seeded fraction of best messages dropped; in [0, 1]",
     "faults.delay_best_fraction": "seeded fraction of best messages delayed; in [0, 1]",
-    "faults.delay_s": "their delay; >= 0",
+    "faults.delay_s": "their delay; 0 to 3600 s",
     "robots.initial": "[[x, y, theta], ...], one row per robot (M >= 1)",
     "robots.leaders": "0-based robots with mu = 1 (they see the reference); at least one, no "
     "repeats",
@@ -314,6 +314,8 @@ IN_PROCESS_ONLY = ("central", "central-free")
 MAX_STEPS = 1_000_000
 MAX_COUNT = 100_000
 MAX_ROBOTS = 1_000
+# A best delayed longer than this is as good as dropped, and the timer must stay in range.
+MAX_DELAY_S = 3600.0
 # A run may use at most this share of the machine's memory, by check_resources' estimate.
 MEMORY_SHARE = 0.5
 
@@ -431,5 +433,7 @@ def check_faults(f: FaultConfig) -> None:
         value = getattr(f, key)
         if not 0 <= value <= 1:
             raise ScenarioError(f"faults.{key}: must be in [0, 1], got {value!r}")
-    if not (math.isfinite(f.delay_s) and f.delay_s >= 0):
-        raise ScenarioError(f"faults.delay_s: must be finite and >= 0, got {f.delay_s!r}")
+    if not (math.isfinite(f.delay_s) and 0 <= f.delay_s <= MAX_DELAY_S):
+        raise ScenarioError(
+            f"faults.delay_s: must be finite and in [0, {MAX_DELAY_S:g}] s, got {f.delay_s!r}"
+        )
