@@ -42,6 +42,7 @@ def one_error_line(processes: Processes, *argv: str) -> str:
         (["--set", "ccpso.polish_iterations=0"], "ccpso.polish_iterations: must be in [1, 1000]"),
         (["--set", "mpc.sqp_exchanges=101"], "mpc.sqp_exchanges: must be in [1, 100]"),
         (["--set", "ccpso.polish=1"], "ccpso.polish: unknown key"),
+        (["--set", "mpc.q=[1e308, 0.1, 0.001]"], "mpc.q: must be within ±1e+09, got 1e+308"),
     ],
 )
 def test_launcher_flags(processes: Processes, args: list[str], message: str) -> None:

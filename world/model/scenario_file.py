@@ -250,6 +250,10 @@ def _coerce(value: Any, default: Any, key: str) -> Any:
     raise TypeError(f"no coercion for {key}")  # an invariant of this module, not user input
 
 
+# No scenario number is larger; squared and weighted in the costs it stays far from overflow.
+MAX_MAGNITUDE = 1e9
+
+
 def _number(value: Any, key: str) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise ScenarioError(f"{key}: must be a number, got {value!r}")
@@ -261,6 +265,8 @@ def _number(value: Any, key: str) -> float:
         ) from None
     if not math.isfinite(number):
         raise ScenarioError(f"{key}: must be finite, got {value!r}")
+    if abs(number) > MAX_MAGNITUDE:
+        raise ScenarioError(f"{key}: must be within ±{MAX_MAGNITUDE:g}, got {value!r}")
     return number
 
 
