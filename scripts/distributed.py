@@ -58,6 +58,8 @@ STARTUP_PER_ROBOT_S = 3.0
 OBSERVER_WAIT_S = 15.0
 # After the run the logger gets this long to flush its sinks (it exits on its own).
 VIZ_FLUSH_S = 20.0
+# The agents' CPU time is counted at each of the last this many steps' telemetry.
+AGENT_CPU_STEPS = 10
 
 
 def compile_kernels(scenario: Scenario) -> None:
@@ -450,8 +452,9 @@ class Supervisor:
             with contextlib.suppress(WireError):
                 k = decode_telemetry(a, limits=self.limits).k  # type: ignore[arg-type]
                 self.progress.update(k + 1)
-                # the agents are all still there (the next step too, if this one's was lost)
-                if k >= self.scenario.step_count - 2 and self.agents_cpu is None:
+                # the last count taken while the same agents were all there stands: on a busy
+                # machine they may have left before the last steps' telemetry is read
+                if k >= self.scenario.step_count - AGENT_CPU_STEPS:
                     self._count_agent_cpu(k)
 
     def _agents(self) -> list[tuple[str, int]]:
