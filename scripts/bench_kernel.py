@@ -32,7 +32,6 @@ _WORKER = r"""
 import json, os, sys, time
 try:
     import numpy as np
-    import agents.inprocess
     from agents.inprocess import run_inprocess
     from agents.mpc.problem import step_problem
     from agents.mpc.solver import robot_rng, solve_step
@@ -40,7 +39,7 @@ try:
 except ImportError as exc:
     print(f"cannot import what it measures: {exc}", flush=True)
     raise SystemExit(1)
-origin = os.path.abspath(agents.inprocess.__file__)
+origin = os.path.abspath(sys.modules[run_inprocess.__module__].__file__)
 if not origin.startswith(os.path.abspath(".") + os.sep):  # the tree lacks it: another's came
     print(f"its modules come from {os.path.dirname(origin)}", flush=True)
     raise SystemExit(1)

@@ -54,12 +54,11 @@ def test_launcher_flags(processes: Processes, args: list[str], message: str) -> 
     [
         (["scripts.bench_floor", "--robots", "0"], "--robots: needs 1 to 1000 robots, got 0"),
         (["scripts.bench_floor", "--rounds", "-5"], "--rounds: must be in [1, 10000000], got -5"),
-        (["scripts.bench_kernel", "--against", "."], "--pairs and --inprocess-pairs"),
+        (["scripts.bench_kernel", "--against", ".", "--pairs", "0"], "--pairs and --inprocess"),
     ],
 )
 def test_benchmark_flags(processes: Processes, args: list[str], message: str) -> None:
-    extra = ["--pairs", "0"] if args[0] == "scripts.bench_kernel" else []
-    assert message in one_error_line(processes, "-m", *args, *extra)
+    assert message in one_error_line(processes, "-m", *args)
 
 
 def test_a_kernel_benchmark_against_a_folder_that_is_no_checkout_measures_nothing(
