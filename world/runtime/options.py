@@ -145,7 +145,8 @@ def add_run_option_arguments(parser: argparse.ArgumentParser | Any) -> None:
         type=float,
         default=DEFAULT_MARGIN_S,
         metavar="SECONDS",
-        help="realtime: agents stop this long before the next tick (default: %(default)s)",
+        help="realtime: agents stop this long before the next tick, less than run.dt_s "
+        "(default: %(default)s)",
     )
     parser.add_argument(
         "--round-budget",
