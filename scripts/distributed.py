@@ -347,6 +347,7 @@ class Supervisor:
         self.startup_timeout_s, self.restart = startup_timeout_s, restart
         self.cores = cores  # which agents run on which core, for the summary
         self.start = time.perf_counter()
+        self.started_at = time.time()  # a record file older than this is not this run's
         self.deadline = self.start + startup_timeout_s
         self.lost: dict[str, str] = {}  # agents that died during the run, and how
         self.restarts = 0
@@ -368,12 +369,12 @@ class Supervisor:
             self.session = session
             self.entities = self._subscribe(session) if session is not None else []
             try:
-                code = self._until_the_world_ends()
+                code = self._until_the_world_ends(out)
                 if code == EXIT_STOPPED:
                     # Stop the children before this session closes: closing it first waits on
                     # links to peers that are frozen or leaving.
                     self.progress.close()
-                    return _stopped(self.children, out, self.stop)
+                    return _stopped(self.children, out, self.stop, self.started_at)
             finally:
                 for entity in self.entities:
                     entity.undeclare()
@@ -396,7 +397,7 @@ class Supervisor:
             ),
         ]
 
-    def _until_the_world_ends(self) -> int | None:
+    def _until_the_world_ends(self, out: Path) -> int | None:
         """None once the world has exited 0; else the exit code to end the launch with."""
         while True:
             if self.stop:
@@ -410,7 +411,10 @@ class Supervisor:
                 failed = []
             if failed:
                 self.progress.close()
-                return _failed(self.children, failed)
+                code = _failed(self.children, failed)
+                if "world" in failed:
+                    print(_checkpoint_note(out, self.started_at), file=sys.stderr)
+                return code
             if self.ready_at is None and time.perf_counter() > self.deadline:
                 self.progress.close()
                 print(
@@ -549,7 +553,7 @@ def _failed(children: Children, failed: list[str]) -> int:
     return EXIT_FAILED
 
 
-def _stopped(children: Children, out: Path, stop: StopFlag) -> int:
+def _stopped(children: Children, out: Path, stop: StopFlag, started_at: float) -> int:
     children.stop(STOP_GRACE_S)
     name = signal.Signals(stop.signal or signal.SIGINT).name
     world = children.procs["world"].returncode
@@ -557,5 +561,19 @@ def _stopped(children: Children, out: Path, stop: StopFlag) -> int:
         steps = len(RunRecord.load(out).inputs)
         print(f"stopped by {name}: record of {steps} steps in {out}", file=sys.stderr)
     else:
-        print(f"stopped by {name}: {children.describe('world')}, no record", file=sys.stderr)
+        note = _checkpoint_note(out, started_at)
+        print(f"stopped by {name}: {children.describe('world')}; {note}", file=sys.stderr)
     return EXIT_STOPPED
+
+
+def _checkpoint_note(out: Path, started_at: float) -> str:
+    """What a world that ended without writing its record left: its last checkpoint, if it
+    wrote one in this run."""
+    try:
+        fresh = out.stat().st_mtime >= started_at
+        steps = len(RunRecord.load(out).inputs) if fresh else None
+    except (OSError, ValueError):
+        steps = None
+    if steps is None:
+        return "no record (the world wrote no checkpoint in this run)"
+    return f"the world's last checkpoint, {steps} steps, is in {out} (marked incomplete)"

@@ -30,9 +30,11 @@ from world.runtime.cli import (
     DEFAULT_LEASE_S,
     EXIT_OK,
     EXIT_STOPPED,
+    add_checkpoint_argument,
     add_security_arguments,
     add_startup_timeout_argument,
     add_version_argument,
+    check_checkpoint,
     check_lease,
     check_out_file,
     check_startup_timeout,
@@ -94,6 +96,7 @@ def build_parser() -> argparse.ArgumentParser:
         f"{STARTUP_TIMEOUT_S / STARTUP_PER_ROBOT_S:g}",
     )
     add_run_option_arguments(group)
+    add_checkpoint_argument(group)
     group.add_argument(
         "--lease",
         type=float,
@@ -162,6 +165,7 @@ def main(argv: list[str] | None = None) -> int:
         args.startup_timeout = max(STARTUP_TIMEOUT_S, STARTUP_PER_ROBOT_S * scenario.robot_count)
     try:
         check_startup_timeout(args.startup_timeout)
+        check_checkpoint(args.checkpoint)
         options = run_options_from_args(args)
         options.check_period(scenario.run.dt_s)
         keys = run_keys(args, scenario.robot_count)
@@ -173,7 +177,7 @@ def main(argv: list[str] | None = None) -> int:
     except WireError as exc:
         fail(str(exc))
     lease = ["--lease", f"{args.lease:g}"]
-    world_argv = [*options.world_argv(), *lease]
+    world_argv = [*options.world_argv(), *lease, "--checkpoint", f"{args.checkpoint:g}"]
     with run_folder("credentials") as tmp:
         if network.router_listen is not None:
             try:

@@ -33,6 +33,7 @@ def one_error_line(processes: Processes, *argv: str) -> str:
         (["--delay-s", "nan"], "faults.delay_s: must be finite and in [0, 3600] s, got nan"),
         (["--delay-s", "1e12"], "in [0, 3600] s, got 1000000000000.0"),
         (["--margin", "nan"], "--margin: must be in [0, 10)"),
+        (["--checkpoint", "nan"], "--checkpoint: must be in [0, 3600] seconds, got nan"),
         (
             ["--mode", "realtime", "--margin", "0.2"],
             "--margin: must be below the control period run.dt_s = 0.2 s, got 0.2",

@@ -45,7 +45,10 @@ def test_three_robots_over_zenoh_equal_inprocess(
 ) -> None:
     toml = scenario_file()
     out = tmp_path / "run.npz"
-    code, stdout, stderr = processes.run_launcher("--scenario", str(toml), "--out", str(out))
+    # a checkpoint after every step: they change nothing, and the final record replaces them
+    code, stdout, stderr = processes.run_launcher(
+        "--scenario", str(toml), "--out", str(out), "--checkpoint", "0.001"
+    )
     assert code == 0, stderr
     assert "run id" in stdout and "E_T" in stdout
     assert re.search(
@@ -340,6 +343,29 @@ def test_a_sigkilled_launchers_folder_is_removed_by_the_next_launch(
     assert left[0].is_dir()
     assert left[0] in remove_orphaned_folders()
     assert not left[0].exists()
+
+
+def test_a_sigkilled_world_leaves_its_last_checkpoint_as_the_record(
+    tmp_path: Path, scenario_file: ScenarioFile, processes: Processes
+) -> None:
+    """A world killed outright writes nothing at its end: its checkpoints hold the steps."""
+    out = tmp_path / "run.npz"
+    launcher, stderr = launched_to_step_2(tmp_path, scenario_file, processes, "--checkpoint", "0.1")
+    deadline = time.perf_counter() + 30
+    while not out.exists():
+        assert time.perf_counter() < deadline, stderr.text
+        time.sleep(0.02)
+    world = child_pid(launcher.pid, "-m\x00world\x00")
+    os.kill(world, signal.SIGKILL)
+    code = launcher.wait(timeout=30)
+    stderr.thread.join(timeout=5)
+    assert code == 1, stderr.text
+    assert f"world (pid {world}) was killed by SIGKILL" in stderr.text
+    assert "the world's last checkpoint" in stderr.text and str(out) in stderr.text
+    record = RunRecord.load(out)
+    assert 1 <= len(record.inputs) < 200
+    assert str(record.incomplete).startswith("the world's last checkpoint, after step")
+    assert group_gone(launcher.pid)
 
 
 def test_when_every_robot_is_gone_the_world_fails_and_keeps_the_steps_done(

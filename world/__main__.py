@@ -14,10 +14,12 @@ from world.model.scenario_file import (
     with_overrides,
 )
 from world.runtime.cli import (
+    add_checkpoint_argument,
     add_insecure_argument,
     add_session_arguments,
     add_startup_timeout_argument,
     add_version_argument,
+    check_checkpoint,
     check_open_router,
     check_out_file,
     check_startup_timeout,
@@ -65,6 +67,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="lockstep: fail the run when a step's reports take longer than this, or than "
         f"{STEP_TIMEOUT_FACTOR:g} x the slowest step so far (default: %(default)s)",
     )
+    add_checkpoint_argument(parser)
     add_insecure_argument(parser)
     add_run_option_arguments(parser)
     add_version_argument(parser)
@@ -120,6 +123,7 @@ def main(argv: list[str] | None = None) -> int:
         options.check_period(scenario.run.dt_s)
         keys = KeySpace(args.run_id, args.prefix)
         check_served_size(scenario, keys.run_id, options.to_wire())
+        check_checkpoint(args.checkpoint)
         if not (math.isfinite(args.step_timeout) and 0 < args.step_timeout <= 3600):
             timeout_s = args.step_timeout
             raise WireError(f"--step-timeout: must be in (0, 3600] seconds, got {timeout_s}")
@@ -156,6 +160,7 @@ def main(argv: list[str] | None = None) -> int:
         wait_launcher_s=args.wait_launcher,
         gone_grace_s=2 * args.lease + 1.0,  # the agents' grace for the world, the other way
         step_timeout_s=args.step_timeout,
+        checkpoint_s=args.checkpoint,
     )
 
 

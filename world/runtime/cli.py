@@ -97,6 +97,30 @@ def add_startup_timeout_argument(
     )
 
 
+# While a run goes on, the world writes its record this often (wall time) by default.
+DEFAULT_CHECKPOINT_S = 10.0
+MAX_CHECKPOINT_S = 3600.0
+
+
+def add_checkpoint_argument(parser: argparse.ArgumentParser | argparse._ArgumentGroup) -> None:
+    parser.add_argument(
+        "--checkpoint",
+        type=float,
+        default=DEFAULT_CHECKPOINT_S,
+        metavar="SECONDS",
+        help="the world writes the record so far this often while the run goes on, so that a "
+        "world killed outright leaves its steps up to then; 0: only at the end "
+        "(default: %(default)s)",
+    )
+
+
+def check_checkpoint(every_s: float) -> float:
+    if not (math.isfinite(every_s) and 0 <= every_s <= MAX_CHECKPOINT_S):
+        limit = f"{MAX_CHECKPOINT_S:g}"
+        raise WireError(f"--checkpoint: must be in [0, {limit}] seconds, got {every_s}")
+    return every_s
+
+
 def check_startup_timeout(timeout_s: float) -> float:
     if not (math.isfinite(timeout_s) and 0 < timeout_s <= MAX_STARTUP_TIMEOUT_S):
         raise WireError(

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 import logging
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -29,7 +30,7 @@ import zenoh
 from world.model.record import RunRecord, record_of
 from world.model.scenario import Scenario
 from world.model.steps import ClosedLoop
-from world.runtime.cli import EXIT_FAILED, EXIT_OK, EXIT_STOPPED
+from world.runtime.cli import DEFAULT_CHECKPOINT_S, EXIT_FAILED, EXIT_OK, EXIT_STOPPED
 from world.runtime.codec import DropCounter, StaleStepError, WireError
 from world.runtime.host_cpu import CpuTimes, cpu_shares, read_cpu_times
 from world.runtime.keys import KeySpace
@@ -61,6 +62,41 @@ STEP_TIMEOUT_FACTOR = 10.0
 # Real time: step 0's states go out this many periods before its tick by default; its agents
 # start cold, all at once (docs/decisions.md, "A lead-in of two periods before step 0").
 LEAD_IN_PERIODS = 2
+
+
+class Checkpoints:
+    """The record so far, written to the record's own path every `every_s` while the run goes
+    on, in a thread of its own so that no tick waits for the disk: a world killed outright
+    (SIGKILL, a crash) leaves the steps up to its last checkpoint, marked incomplete. The
+    record written at the end takes the checkpoint's place."""
+
+    def __init__(self, out: Path, every_s: float = DEFAULT_CHECKPOINT_S) -> None:
+        self.out, self.every_s = out, every_s
+        self.last = time.perf_counter()
+        self.thread: threading.Thread | None = None
+
+    def due(self) -> bool:
+        if self.every_s <= 0 or time.perf_counter() - self.last < self.every_s:
+            return False
+        return self.thread is None or not self.thread.is_alive()
+
+    def write(self, record: RunRecord) -> None:
+        self.last = time.perf_counter()
+        self.thread = threading.Thread(
+            target=self._save, args=(record,), name="checkpoint", daemon=True
+        )
+        self.thread.start()
+
+    def _save(self, record: RunRecord) -> None:
+        try:
+            record.save(self.out)
+        except OSError as exc:
+            log.warning("cannot write a checkpoint of the record to %s: %s", self.out, exc)
+
+    def close(self) -> None:
+        """Wait for the checkpoint being written, if any: the final record goes after it."""
+        if self.thread is not None:
+            self.thread.join()
 
 
 class World:
@@ -116,6 +152,7 @@ class World:
         self._late: set[tuple[int, int]] = set()
         self._unfinished: set[tuple[int, int]] = set()
         self.roster = np.ones(robots, dtype=bool)
+        self.checkpoints: Checkpoints | None = None  # run_world writes the record's path
         self.inbox = Inbox()
         self.presence = Presence(keys)
         self.running = False
@@ -222,6 +259,14 @@ class World:
             self._note_silent(k)
         self._apply(k, deadline)
         self._telemetry.put(encode_telemetry(self.loop.telemetry(k)))
+        if self.checkpoints is not None and self.checkpoints.due():
+            steps = self.scenario.step_count
+            self.checkpoints.write(
+                self.record(
+                    f"the world's last checkpoint, after step {k + 1} of {steps}: the world "
+                    "ended without writing its record"
+                )
+            )
 
     def _publish_states(self, k: int, tick: float | None) -> None:
         for j, publisher in enumerate(self._state_pubs):
@@ -438,12 +483,13 @@ def run_world(
     wait_launcher_s: float = 0.0,
     gone_grace_s: float = 3.0,
     step_timeout_s: float = DEFAULT_STEP_TIMEOUT_S,
+    checkpoint_s: float = DEFAULT_CHECKPOINT_S,
 ) -> int:
     """Run the world until the scenario ends or a signal; write the record; the exit code.
 
     options: the run's options, served to the agents with the scenario; wait_launcher_s and
     wait_viz_s: once the robots are ready, wait up to this long for the launcher's and the
-    Rerun logger's tokens.
+    Rerun logger's tokens; checkpoint_s: write the record so far this often (0: only at the end).
     """
     world = World(
         scenario,
@@ -456,6 +502,7 @@ def run_world(
         step_timeout_s=step_timeout_s,
     )
     world.client = json.loads(config.get_json("mode")) == "client"
+    world.checkpoints = Checkpoints(out, checkpoint_s)
     try:
         session = open_session(config)
     except zenoh.ZError as exc:
@@ -479,6 +526,7 @@ def run_world(
         log.error("%s; the record holds the steps done, marked incomplete", exc)
         code, incomplete = EXIT_FAILED, str(exc)
     finally:
+        world.checkpoints.close()
         record = world.record(incomplete)
         record.save(out)
         end = "complete" if not incomplete else "INCOMPLETE"
