@@ -412,7 +412,7 @@ class Supervisor:
             if failed:
                 self.progress.close()
                 code = _failed(self.children, failed)
-                if "world" in failed:
+                if "world" in failed and not _world_wrote_its_record(self.children):
                     print(_checkpoint_note(out, self.started_at), file=sys.stderr)
                 return code
             if self.ready_at is None and time.perf_counter() > self.deadline:
@@ -556,14 +556,18 @@ def _failed(children: Children, failed: list[str]) -> int:
 def _stopped(children: Children, out: Path, stop: StopFlag, started_at: float) -> int:
     children.stop(STOP_GRACE_S)
     name = signal.Signals(stop.signal or signal.SIGINT).name
-    world = children.procs["world"].returncode
-    if world in (EXIT_OK, EXIT_STOPPED, EXIT_FAILED):  # the world wrote its record
+    if _world_wrote_its_record(children):
         steps = len(RunRecord.load(out).inputs)
         print(f"stopped by {name}: record of {steps} steps in {out}", file=sys.stderr)
     else:
         note = _checkpoint_note(out, started_at)
         print(f"stopped by {name}: {children.describe('world')}; {note}", file=sys.stderr)
     return EXIT_STOPPED
+
+
+def _world_wrote_its_record(children: Children) -> bool:
+    """The world exited with one of its own codes: it wrote its record as it ended."""
+    return children.procs["world"].returncode in (EXIT_OK, EXIT_STOPPED, EXIT_FAILED)
 
 
 def _checkpoint_note(out: Path, started_at: float) -> str:
