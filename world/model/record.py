@@ -192,10 +192,11 @@ def record_of(
     injected_drops: np.ndarray | None = None,
     injected_delays: np.ndarray | None = None,
     incomplete: str = "",
+    steps: int | None = None,
 ) -> RunRecord:
-    """The record of the loop's applied steps (all of them after a complete run); incomplete:
-    why the run ended early ("" when it did not)."""
-    scenario, k = loop.scenario, loop.done
+    """The record of the loop's applied steps (all of them after a complete run), or of its
+    first `steps`; incomplete: why the run ended early ("" when it did not)."""
+    scenario, k = loop.scenario, loop.done if steps is None else steps
     states = loop.states[: k + 1].copy()
     evaluation = evaluate_states(scenario, states)
     robots = scenario.robot_count

@@ -66,9 +66,10 @@ LEAD_IN_PERIODS = 2
 
 class Checkpoints:
     """The record so far, written to the record's own path every `every_s` while the run goes
-    on, in a thread of its own so that no tick waits for the disk: a world killed outright
-    (SIGKILL, a crash) leaves the steps up to its last checkpoint, marked incomplete. The
-    record written at the end takes the checkpoint's place."""
+    on, built and written in a thread of its own so that no tick waits for the copy or the disk
+    (the rows of applied steps no longer change): a world killed outright (SIGKILL, a crash)
+    leaves the steps up to its last checkpoint, marked incomplete. The record written at the
+    end takes the checkpoint's place."""
 
     def __init__(self, out: Path, every_s: float = DEFAULT_CHECKPOINT_S) -> None:
         self.out, self.every_s = out, every_s
@@ -80,16 +81,16 @@ class Checkpoints:
             return False
         return self.thread is None or not self.thread.is_alive()
 
-    def write(self, record: RunRecord) -> None:
+    def write(self, build: Callable[[], RunRecord]) -> None:
         self.last = time.perf_counter()
         self.thread = threading.Thread(
-            target=self._save, args=(record,), name="checkpoint", daemon=True
+            target=self._save, args=(build,), name="checkpoint", daemon=True
         )
         self.thread.start()
 
-    def _save(self, record: RunRecord) -> None:
+    def _save(self, build: Callable[[], RunRecord]) -> None:
         try:
-            record.save(self.out)
+            build().save(self.out)
         except OSError as exc:
             log.warning("cannot write a checkpoint of the record to %s: %s", self.out, exc)
 
@@ -163,15 +164,16 @@ class World:
         """Steps applied."""
         return self.loop.done
 
-    def record(self, incomplete: str = "") -> RunRecord:
-        """The record of the steps applied so far (all of them after a complete run);
-        incomplete: why the run ended early."""
+    def record(self, incomplete: str = "", steps: int | None = None) -> RunRecord:
+        """The record of the steps applied so far (all of them after a complete run), or of
+        the first `steps`; incomplete: why the run ended early."""
         return record_of(
             self.loop,
             dropped_messages=int(self.drops.total + self.agent_drops.sum()),
             injected_drops=self.injected[0],
             injected_delays=self.injected[1],
             incomplete=incomplete,
+            steps=steps,
         )
 
     def run(self, session: zenoh.Session, *, startup_timeout_s: float) -> None:
@@ -260,13 +262,11 @@ class World:
         self._apply(k, deadline)
         self._telemetry.put(encode_telemetry(self.loop.telemetry(k)))
         if self.checkpoints is not None and self.checkpoints.due():
-            steps = self.scenario.step_count
-            self.checkpoints.write(
-                self.record(
-                    f"the world's last checkpoint, after step {k + 1} of {steps}: the world "
-                    "ended without writing its record"
-                )
+            why = (
+                f"the world's last checkpoint, after step {k + 1} of {self.scenario.step_count}:"
+                " the world ended without writing its record"
             )
+            self.checkpoints.write(lambda: self.record(why, steps=k + 1))
 
     def _publish_states(self, k: int, tick: float | None) -> None:
         for j, publisher in enumerate(self._state_pubs):
