@@ -67,6 +67,8 @@ class Mailbox:
         self.drops = drops
         self.stop = stop
         self.options = options or AgentOptions()
+        # Any exchange number of the step is accepted (rounds that may time out).
+        self.open_window = self.options.round_budget_s is not None or self.options.mode == "realtime"
         self.nbr_index, self.nbr_weight = scenario.neighbor_table()
         self.dt_s = scenario.run.dt_s
         self.ticks = TickSchedule(self.dt_s)
@@ -123,11 +125,6 @@ class Mailbox:
 
         self.inbox = _TimedInbox(self.inbox, timed_get)  # type: ignore[assignment]
         self.handle = timed_handle  # type: ignore[method-assign]
-
-    @property
-    def open_window(self) -> bool:
-        """Any exchange number of the step is accepted (rounds that may time out)."""
-        return self.options.round_budget_s is not None or self.options.mode == "realtime"
 
     def wait_for(
         self,
@@ -221,6 +218,8 @@ class Mailbox:
         """The controller's exchange for this robot alone (batch B = 1)."""
         nbr_index, nbr_weight = self.nbr_index[self.robot], self.nbr_weight[self.robot]
         width = len(nbr_index)
+        # (slot, neighbour) of the slots with a neighbour: padding slots stay zero
+        filled = [(slot, int(nbr_index[slot])) for slot in range(width) if nbr_weight[slot] > 0]
         budget_s = self.options.round_budget_s
         max_lag = self.options.max_lag
         lag = self.round_lag
@@ -237,12 +236,10 @@ class Mailbox:
             if self.refining:  # the step's rounds are over: take what has come
                 until = time.perf_counter()
             if max_lag is None:
-                self.wait_for(
-                    lambda: all((number, i) in self.bests for i in self.participants()),
-                    until,
-                    lambda: self._missing(number),
-                    lambda: self._awaited(number),
-                )
+                if until is None:
+                    self._await_round(number)
+                else:
+                    self._wait_round(number, until)
                 plan_of, wanted = self._plan_of, number
             else:
                 wanted = max(0, number - lag(number))
@@ -252,13 +249,50 @@ class Mailbox:
                 )
                 plan_of = self._newest_plan_of
             out = np.zeros((1, width, *plans.shape[1:]))
-            for slot in range(width):
-                if nbr_weight[slot] > 0:  # padding slots stay zero
-                    out[0, slot] = plan_of(int(nbr_index[slot]), wanted)
+            for slot, i in filled:
+                out[0, slot] = plan_of(i, wanted)
             self.number = number + 1
             return out
 
         return exchange
+
+    def _wait_round(self, number: int, until: float | None) -> None:
+        """Handle events until every participant's best of `number` is in, or `until` passes."""
+        self.wait_for(
+            lambda: all((number, i) in self.bests for i in self.participants()),
+            until,
+            lambda: self._missing(number),
+            lambda: self._awaited(number),
+        )
+
+    def _await_round(self, number: int) -> None:
+        """_wait_round(number, None) in a loop of its own: every round of a lockstep run comes
+        here, so it blocks on the channel of the first best missing with no callables to build
+        and call; the rare cases that need more (the world gone, a later state of this robot)
+        go to wait_for, and the alarm is wait_for's."""
+        get, handle, stop, awaited = self.inbox.get, self.handle, self.stop, None
+        alarm = time.perf_counter() + self.stall_alarm_s
+        while True:
+            bests = self.bests
+            for i in self.participants():
+                if (number, i) not in bests:
+                    awaited = ("best", i)
+                    break
+            else:
+                return
+            if self.world_gone_at is not None or (
+                self.in_step and self.newest_own_step > self.step
+            ):
+                self._wait_round(number, None)
+                return
+            event = get(stop, alarm, awaited)
+            if event is not None:
+                handle(event)
+            elif time.perf_counter() >= alarm:
+                raise RunFailedError(
+                    f"step {self.step}: waited {self.stall_alarm_s:g} s for "
+                    f"{self._missing(number)}, in vain"
+                )
 
     def round_lag(self, number: int) -> int:
         """With a max_lag (real time): how far behind a neighbour's newest best may be in round
