@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import math
 from pathlib import Path
 
 from world.model.scenario import Scenario, ScenarioError
@@ -29,7 +28,7 @@ from world.runtime.cli import (
 )
 from world.runtime.codec import WireError
 from world.runtime.keys import KeySpace
-from world.runtime.options import add_run_option_arguments, run_options_from_args
+from world.runtime.options import add_run_option_arguments, check_seconds, run_options_from_args
 from world.runtime.process import DEFAULT_STEP_TIMEOUT_S, STEP_TIMEOUT_FACTOR, run_world
 from world.runtime.served import check_served_size
 from world.runtime.session import DEFAULT_ENDPOINT, StopFlag, check_endpoint
@@ -114,19 +113,16 @@ def main(argv: list[str] | None = None) -> int:
     log = setup_logging("world")
     scenario = read_scenario(args)
     check_out_file(args.out)
-    for option, seconds in (("--wait-viz", args.wait_viz), ("--wait-launcher", args.wait_launcher)):
-        if not 0 <= seconds <= 600:
-            fail(f"{option}: must be in [0, 600] seconds, got {seconds}")
     try:
+        check_seconds("--wait-viz", args.wait_viz, 0, 600)
+        check_seconds("--wait-launcher", args.wait_launcher, 0, 600)
         check_startup_timeout(args.startup_timeout)
         options = run_options_from_args(args)
         options.check_period(scenario.run.dt_s)
         keys = KeySpace(args.run_id, args.prefix)
         check_served_size(scenario, keys.run_id, options.to_wire())
         check_checkpoint(args.checkpoint)
-        if not (math.isfinite(args.step_timeout) and 0 < args.step_timeout <= 3600):
-            timeout_s = args.step_timeout
-            raise WireError(f"--step-timeout: must be in (0, 3600] seconds, got {timeout_s}")
+        check_seconds("--step-timeout", args.step_timeout, 0, 3600, lower_open=True)
         if args.router is not None:
             check_endpoint(args.router)
             if args.credentials is None:

@@ -68,7 +68,9 @@ class Mailbox:
         self.stop = stop
         self.options = options or AgentOptions()
         # Any exchange number of the step is accepted (rounds that may time out).
-        self.open_window = self.options.round_budget_s is not None or self.options.mode == "realtime"
+        self.open_window = (
+            self.options.round_budget_s is not None or self.options.mode == "realtime"
+        )
         self.nbr_index, self.nbr_weight = scenario.neighbor_table()
         self.dt_s = scenario.run.dt_s
         self.ticks = TickSchedule(self.dt_s)

@@ -9,7 +9,6 @@ from __future__ import annotations
 import argparse
 import importlib.metadata
 import logging
-import math
 import sys
 import tempfile
 from pathlib import Path
@@ -20,6 +19,7 @@ import zenoh
 from world.runtime.codec import WireError
 from world.runtime.keys import DEFAULT_PREFIX
 from world.runtime.members import ROUTER, SecurityError, check_member, load_member
+from world.runtime.options import check_seconds
 from world.runtime.secure_config import (
     check_user_file,
     client_settings,
@@ -115,18 +115,11 @@ def add_checkpoint_argument(parser: argparse.ArgumentParser | argparse._Argument
 
 
 def check_checkpoint(every_s: float) -> float:
-    if not (math.isfinite(every_s) and 0 <= every_s <= MAX_CHECKPOINT_S):
-        limit = f"{MAX_CHECKPOINT_S:g}"
-        raise WireError(f"--checkpoint: must be in [0, {limit}] seconds, got {every_s}")
-    return every_s
+    return check_seconds("--checkpoint", every_s, 0, MAX_CHECKPOINT_S)
 
 
 def check_startup_timeout(timeout_s: float) -> float:
-    if not (math.isfinite(timeout_s) and 0 < timeout_s <= MAX_STARTUP_TIMEOUT_S):
-        raise WireError(
-            f"--startup-timeout: must be in (0, {MAX_STARTUP_TIMEOUT_S:g}] seconds, got {timeout_s}"
-        )
-    return timeout_s
+    return check_seconds("--startup-timeout", timeout_s, 0, MAX_STARTUP_TIMEOUT_S, lower_open=True)
 
 
 def add_security_arguments(
@@ -214,9 +207,7 @@ def check_open_router(endpoint: str, insecure: bool, option: str) -> None:
 
 
 def check_lease(lease_s: float) -> float:
-    if not (math.isfinite(lease_s) and 0.1 <= lease_s <= 600):
-        raise WireError(f"--lease: must be in [0.1, 600] seconds, got {lease_s}")
-    return lease_s
+    return check_seconds("--lease", lease_s, 0.1, 600)
 
 
 def config_from_args(

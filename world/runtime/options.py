@@ -57,13 +57,13 @@ class RunOptions:
     def __post_init__(self) -> None:
         if self.mode not in MODES:
             raise WireError(f"--mode: must be one of {', '.join(MODES)}, got {self.mode!r}")
-        _in_range("--margin", self.margin_s, 0, 10, upper_open=True)
+        check_seconds("--margin", self.margin_s, 0, 10, upper_open=True)
         if self.round_budget_s is not None:
-            _in_range("--round-budget", self.round_budget_s, 0, 60)
+            check_seconds("--round-budget", self.round_budget_s, 0, 60)
         if self.lead_in_s is not None:
             if self.mode != "realtime":
                 raise WireError("--lead-in: only with --mode realtime (lockstep has no ticks)")
-            _in_range("--lead-in", self.lead_in_s, 0, MAX_LEAD_IN_S)
+            check_seconds("--lead-in", self.lead_in_s, 0, MAX_LEAD_IN_S)
         if self.max_lag is not None:
             if self.mode != "realtime":
                 raise WireError(
@@ -115,13 +115,22 @@ class RunOptions:
         return argv
 
 
-def _in_range(
-    flag: str, value: float, low: float, high: float, *, upper_open: bool = False
-) -> None:
-    inside = low <= value < high if upper_open else low <= value <= high
-    if not (isinstance(value, float | int) and math.isfinite(value) and inside):
-        bracket = ")" if upper_open else "]"
-        raise WireError(f"{flag}: must be in [{low:g}, {high:g}{bracket} seconds, got {value}")
+def check_seconds(
+    flag: str,
+    value: float,
+    low: float,
+    high: float,
+    *,
+    lower_open: bool = False,
+    upper_open: bool = False,
+) -> float:
+    """value, if a finite number of seconds in the interval; else WireError naming `flag`."""
+    above = low < value if lower_open else low <= value
+    below = value < high if upper_open else value <= high
+    if not (isinstance(value, float | int) and math.isfinite(value) and above and below):
+        interval = f"{'(' if lower_open else '['}{low:g}, {high:g}{')' if upper_open else ']'}"
+        raise WireError(f"{flag}: must be in {interval} seconds, got {value}")
+    return value
 
 
 def add_run_option_arguments(parser: argparse.ArgumentParser | Any) -> None:
