@@ -3,10 +3,14 @@ alarm, every wait bounded."""
 
 from __future__ import annotations
 
+import dataclasses
+import time
+
 import numpy as np
 import pytest
 from mailboxes import deliver, mailbox_with_neighbours, plan_numbered
 
+from agents.runtime.mailbox import ResyncError
 from agents.runtime.options import AgentOptions
 from world.runtime.session import RunFailedError
 
@@ -54,4 +58,26 @@ def test_a_round_that_nothing_reaches_fails_after_the_stall_alarm() -> None:
     deliver(mailbox, 4, 0)
     exchange = mailbox.exchange(lambda number, plan: None)
     with pytest.raises(RunFailedError, match=r"robot 1's best 0 \(its newest: -1\)"):
+        exchange(0, np.zeros((1, 10, 2)))
+
+
+def test_a_round_fails_once_the_world_has_been_gone_its_grace() -> None:
+    """An exact round does not wait for the stall alarm when the world left: it fails after
+    the world's grace, naming that."""
+    mailbox = mailbox_with_neighbours(dataclasses.replace(LOCKSTEP, world_grace_s=0.01))
+    mailbox.stall_alarm_s = 5.0
+    mailbox.world_gone_at = time.perf_counter() - 1.0
+    exchange = mailbox.exchange(lambda number, plan: None)
+    with pytest.raises(RunFailedError, match="the world left the run during step 0"):
+        exchange(0, np.zeros((1, 10, 2)))
+
+
+def test_a_later_state_of_this_robot_abandons_the_round() -> None:
+    """This robot's state of a later step came mid-step (it froze and the world went on): the
+    round is abandoned for the newest step instead of waiting for bests that never come."""
+    mailbox = mailbox_with_neighbours(LOCKSTEP)
+    mailbox.stall_alarm_s = 5.0
+    mailbox.in_step, mailbox.newest_own_step = True, 1
+    exchange = mailbox.exchange(lambda number, plan: None)
+    with pytest.raises(ResyncError):
         exchange(0, np.zeros((1, 10, 2)))
