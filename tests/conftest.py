@@ -5,11 +5,18 @@ The plain functions behind them are in helpers.py."""
 
 from __future__ import annotations
 
+import signal
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 from helpers import Processes, ScenarioFile, loopback_endpoint, small_toml
+
+# Tests press Ctrl-C (SIGINT to a process group) as a terminal would. A test run started in the
+# background of a script inherits SIGINT ignored, and so would every process it starts: Python
+# then never raises KeyboardInterrupt, and such a process no longer stops on Ctrl-C.
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 @pytest.fixture
