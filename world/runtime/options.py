@@ -125,9 +125,10 @@ def check_seconds(
     upper_open: bool = False,
 ) -> float:
     """value, if a finite number of seconds in the interval; else WireError naming `flag`."""
-    above = low < value if lower_open else low <= value
-    below = value < high if upper_open else value <= high
-    if not (isinstance(value, float | int) and math.isfinite(value) and above and below):
+    inside = isinstance(value, float | int) and math.isfinite(value)  # a number, then compared
+    inside = inside and (low < value if lower_open else low <= value)
+    inside = inside and (value < high if upper_open else value <= high)
+    if not inside:
         interval = f"{'(' if lower_open else '['}{low:g}, {high:g}{')' if upper_open else ']'}"
         raise WireError(f"{flag}: must be in {interval} seconds, got {value}")
     return value
