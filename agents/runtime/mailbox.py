@@ -159,10 +159,7 @@ class Mailbox:
             if until is not None and now >= until:
                 return done()
             if alarm is not None and now >= alarm and not done():
-                what = waiting_for() if waiting_for is not None else "an event"
-                raise RunFailedError(
-                    f"step {self.step}: waited {self.stall_alarm_s:g} s for {what}, in vain"
-                )
+                raise self._stalled(waiting_for() if waiting_for is not None else "an event")
         return True
 
     def begin_step(self) -> StateMessage:
@@ -291,10 +288,12 @@ class Mailbox:
             if event is not None:
                 handle(event)
             elif time.perf_counter() >= alarm:
-                raise RunFailedError(
-                    f"step {self.step}: waited {self.stall_alarm_s:g} s for "
-                    f"{self._missing(number)}, in vain"
-                )
+                raise self._stalled(self._missing(number))
+
+    def _stalled(self, what: str) -> RunFailedError:
+        """The stall alarm's failure: waited stall_alarm_s for `what`."""
+        waited = f"waited {self.stall_alarm_s:g} s"
+        return RunFailedError(f"step {self.step}: {waited} for {what}, in vain")
 
     def round_lag(self, number: int) -> int:
         """With a max_lag (real time): how far behind a neighbour's newest best may be in round
