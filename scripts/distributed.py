@@ -297,6 +297,7 @@ def _start_logger(
         prefix=keys.prefix,
         network=[*network.agent, *network.member_argv(VIEWER)],
         scenario_file=scenario_file,
+        owner=os.getpid(),
     )
     return subprocess.Popen(argv, env=env, stdin=subprocess.DEVNULL, start_new_session=True)
 

@@ -8,6 +8,7 @@ simulation times they hold, and that the values are the record's.
 from __future__ import annotations
 
 import contextlib
+import io
 import os
 import signal
 import subprocess
@@ -20,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import ENV, ROOT, assert_same_record, free_port, small_scenario
+from helpers import ENV, ROOT, assert_same_record, free_port, group_gone, small_scenario
 from recordings import RERUN, Entity, read_rrd, verify
 
 from agents.inprocess import run_inprocess
@@ -178,11 +179,13 @@ def test_logger_argv_parses_back_to_the_same_options(tmp_path: Path) -> None:
         grpc_port=9000,
         web_port=9001,
     )
-    argv = logger_argv(options, run_id="r1", prefix="p/v1", network=("--peer", "tcp/h:1"))
+    argv = logger_argv(
+        options, run_id="r1", prefix="p/v1", network=("--peer", "tcp/h:1"), owner=4242
+    )
     assert argv[:3] == [sys.executable, "-m", "viz"]
     args = build_parser().parse_args(argv[3:])
     assert viz_options_from_args(args) == options
-    assert (args.run_id, args.prefix, args.peer) == ("r1", "p/v1", ["tcp/h:1"])
+    assert (args.run_id, args.prefix, args.peer, args.owner) == ("r1", "p/v1", ["tcp/h:1"], 4242)
 
 
 @pytest.mark.parametrize(
@@ -192,6 +195,7 @@ def test_logger_argv_parses_back_to_the_same_options(tmp_path: Path) -> None:
         (["--stdin", "--record", "x.npz"], "give one source"),
         (["--stdin"], "no sink"),
         (["--stdin", "--save", "x.txt"], "--save: must name an .rrd file"),
+        (["--stdin", "--save", "x.rrd", "--owner", "0"], "--owner: must be a process id"),
     ],
 )
 def test_cli_refuses_bad_input_with_one_line(argv: list[str], message: str) -> None:
@@ -427,6 +431,55 @@ def test_ctrl_c_leaves_a_complete_valid_recording(tmp_path: Path, tiny_record: R
     steps = read_rrd(out)[f"/{rec.ERROR_FORMATION}"].steps
     # Every step handed over before the signal is there (the last one may not be printed yet).
     assert steps == list(range(len(steps))) and printed <= steps[-1] <= printed + 1
+
+
+# A launcher that started a web-viewer logger, handed it a run and died without stopping it
+# (as when SIGKILLed); it prints the logger's pid once the logger serves.
+PARENT_THEN_GONE = textwrap.dedent(
+    """
+    import os, subprocess, sys, time
+    frames, log, grpc, web = sys.argv[1:5]
+    with open(log, "wb") as err:
+        child = subprocess.Popen(
+            [sys.executable, "-m", "viz", "--stdin", "--run-id", "t", "--serve-web",
+             "--grpc-port", grpc, "--web-port", web],
+            stdin=subprocess.PIPE, stdout=err, stderr=err, start_new_session=True,
+        )
+    child.stdin.write(open(frames, "rb").read())
+    child.stdin.close()
+    deadline = time.monotonic() + 60
+    while b"still serving" not in open(log, "rb").read() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    print(child.pid, flush=True)
+    os._exit(0)
+    """
+)
+
+
+def test_a_web_viewer_left_by_its_parent_stops_serving(
+    tmp_path: Path, tiny_record: RunRecord
+) -> None:
+    """Its launcher gone, a logger serving the web viewer stops instead of holding its ports
+    for good (it ignores Ctrl-C: its parent owns its lifetime)."""
+    frames, log = io.BytesIO(), tmp_path / "viz.log"
+    write_frame(frames, encode_scenario(tiny_record.resolved_scenario(), "t"))
+    for k in range(4):
+        write_frame(frames, encode_telemetry(tiny_record.telemetry(k)))
+    (tmp_path / "frames").write_bytes(frames.getvalue())
+    parent = subprocess.run(
+        [sys.executable, "-c", PARENT_THEN_GONE, str(tmp_path / "frames"), str(log),
+         str(free_port()), str(free_port())],
+        env=ENV, cwd=ROOT, capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert "still serving" in log.read_text(), log.read_text()
+    logger = int(parent.stdout.split()[0])
+    deadline = time.monotonic() + 30
+    while not group_gone(logger) and time.monotonic() < deadline:  # its own session
+        time.sleep(0.1)
+    if not group_gone(logger):
+        os.killpg(logger, signal.SIGKILL)
+        pytest.fail(f"the logger served on after its parent was gone:\n{log.read_text()}")
+    assert "this one's owner, is gone; stopping" in log.read_text()
 
 
 def test_sigterm_to_the_logger_closes_the_recording(tmp_path: Path, tiny_record: RunRecord) -> None:

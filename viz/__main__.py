@@ -48,6 +48,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--recording-id", help="Rerun recording id (default: the run id, or the record's name)"
     )
     parser.add_argument(
+        "--owner",
+        type=int,
+        metavar="PID",
+        help="with --serve-web: stop serving once process PID is gone (a launcher passes its "
+        "own; --stdin: the parent process, always)",
+    )
+    parser.add_argument(
         "--nice",
         type=int,
         default=10,
@@ -71,6 +78,8 @@ def main(argv: list[str] | None = None) -> int:
         fail(str(exc))
     if not options.enabled:
         fail("no sink: give --save FILE.rrd, --viewer, --connect-viewer URL or --serve-web")
+    if args.owner is not None and args.owner <= 0:
+        fail(f"--owner: must be a process id (> 0), got {args.owner}")
     if args.nice < 0:
         fail(f"--nice: must be >= 0 (a logger never outranks the run), got {args.nice}")
     os.nice(args.nice)

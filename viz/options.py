@@ -148,6 +148,7 @@ def logger_argv(
     network: Sequence[str] = (),
     scenario_file: Path | None = None,
     recording_id: str | None = None,
+    owner: int | None = None,
     python: str = sys.executable,
 ) -> list[str]:
     """argv of the logger of a distributed run: `python -m viz`, subscribed to the telemetry.
@@ -155,7 +156,8 @@ def logger_argv(
     network: the agents' Zenoh options, e.g. ("--peer", "tcp/127.0.0.1:7447") or
     ("--connect", ENDPOINT); scenario_file: the run's scenario (TOML or resolved JSON), else the
     logger asks the world's queryable; recording_id: default the run id, so that every sink and
-    every later replay of the run land in the same Rerun recording.
+    every later replay of the run land in the same Rerun recording; owner: the pid whose end
+    ends a web viewer's serving (the launcher's own).
     """
     argv = [python, "-m", "viz", "--run-id", run_id]
     if prefix is not None:
@@ -165,6 +167,8 @@ def logger_argv(
         argv += ["--scenario", str(scenario_file)]
     if recording_id is not None:
         argv += ["--recording-id", recording_id]
+    if owner is not None:
+        argv += ["--owner", str(owner)]
     return argv + options.argv()
 
 

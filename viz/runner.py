@@ -63,14 +63,18 @@ class Session:
             return
         self.pipeline.submit(telemetry)
 
-    def finish(self, stop: StopFlag, code: int) -> int:
+    def finish(self, stop: StopFlag, code: int, owner: int | None = None) -> int:
+        """Close the sinks, after serving the web viewer until Ctrl-C, or until the process
+        `owner` is gone: a launcher's logger left behind would serve on, its ports held."""
         if self.options.serve_web and not stop:
             print(
                 "viz: the run is over; still serving the web viewer until Ctrl-C", file=sys.stderr
             )
             stop.install()
-            while not stop:
+            while not stop and (owner is None or _alive(owner)):
                 time.sleep(0.1)
+            if not stop:
+                print(f"viz: process {owner}, this one's owner, is gone; stopping", file=sys.stderr)
         files_done, done = self.pipeline.close()
         for name, stats in self.pipeline.stats().items():
             line = f"viz: {name}: {stats.logged} steps logged, {stats.dropped} dropped"
@@ -118,6 +122,7 @@ def from_pipe(args: argparse.Namespace, options: VizOptions, stop: StopFlag) -> 
     from world.runtime.wire import Limits
 
     run_id = args.run_id or "inprocess"
+    owner = os.getppid()  # the process at the other end of stdin owns this one's lifetime
     frames: queue.SimpleQueue[bytes | Exception | None] = queue.SimpleQueue()
 
     # Unbuffered: a daemon thread blocked in a buffered read would abort the interpreter's exit
@@ -162,7 +167,22 @@ def from_pipe(args: argparse.Namespace, options: VizOptions, stop: StopFlag) -> 
             session.bad += 1
             if session.bad == 1:
                 log.warning("dropped a bad telemetry frame: %s", exc)
-    return session.finish(stop, code)
+    return session.finish(stop, code, owner)
+
+
+def _alive(pid: int) -> bool:
+    """Whether process `pid` is running (on Linux a zombie, dead but not yet reaped, is not)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's: it exists
+        return True
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as stat:
+            return stat.read().rsplit(b")", 1)[1].split()[0] != b"Z"
+    except (OSError, IndexError):  # no /proc: it exists
+        return True
 
 
 def _next(frames: queue.SimpleQueue[Any], stop: StopFlag) -> Any:

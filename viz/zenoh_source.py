@@ -91,7 +91,7 @@ def _run(
         telemetry_sub.undeclare()
         presence_sub.undeclare()
     if follower.viz is not None:
-        code = follower.viz.finish(stop, code)
+        code = follower.viz.finish(stop, code, args.owner)
     return code
 
 
