@@ -19,6 +19,7 @@ from world.model.scenario import Scenario, ScenarioError
 from world.model.scenario_file import load_scenario, scenario_from_json
 from world.model.steps import StepTelemetry
 from world.runtime.session import StopFlag
+from world.runtime.spawn import process_running
 
 EXIT_OK = 0
 EXIT_FAILED = 1
@@ -71,7 +72,7 @@ class Session:
                 "viz: the run is over; still serving the web viewer until Ctrl-C", file=sys.stderr
             )
             stop.install()
-            while not stop and (owner is None or _alive(owner)):
+            while not stop and (owner is None or process_running(owner)):
                 time.sleep(0.1)
             if not stop:
                 print(f"viz: process {owner}, this one's owner, is gone; stopping", file=sys.stderr)
@@ -168,21 +169,6 @@ def from_pipe(args: argparse.Namespace, options: VizOptions, stop: StopFlag) -> 
             if session.bad == 1:
                 log.warning("dropped a bad telemetry frame: %s", exc)
     return session.finish(stop, code, owner)
-
-
-def _alive(pid: int) -> bool:
-    """Whether process `pid` is running (on Linux a zombie, dead but not yet reaped, is not)."""
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # another user's: it exists
-        return True
-    try:
-        with open(f"/proc/{pid}/stat", "rb") as stat:
-            return stat.read().rsplit(b")", 1)[1].split()[0] != b"Z"
-    except (OSError, IndexError):  # no /proc: it exists
-        return True
 
 
 def _next(frames: queue.SimpleQueue[Any], stop: StopFlag) -> Any:
